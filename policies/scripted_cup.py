@@ -1,0 +1,153 @@
+"""Scripted expert for cup_on_table: a closed-loop pick and place from the simulator's state.
+
+Every `infer` call decides the phase from the current state alone (where the cup
+is, whether it is between closed fingers, where the TCP is), never from a clock or
+a replayed plan, so the expert can take over from any state in the middle of an
+episode (it doubles as the simulated teleoperator). It then plans a straight TCP
+line towards the phase's waypoint at a fixed Cartesian speed, hand pointing down,
+and turns it into joint targets with Pinocchio IK, one per control step.
+
+Phases: reach above the cup, descend, close, lift, carry over the target region,
+lower, open, retreat.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from vlaconf.policies.base import Observation, PolicyMetadata, PolicyOutput
+from vlaconf.policies.ik import FloatArray, PoseIK
+from vlaconf.sim.world import SimWorld
+
+
+@dataclass(frozen=True, kw_only=True)
+class CupExpertConfig:
+    chunk: int = 16  # H rows, as the built-in VLA emits
+    control_hz: float = 15.0
+    speed: float = 0.18  # [m/s] TCP speed: inside the FR3's joint limits at dynamics 0.4
+    approach_height: float = 0.13  # [m] above the cup's centre before descending
+    carry_height: float = 0.20  # [m] TCP height while carrying
+    grasp_height_frac: float = 0.55  # grasp at this fraction of the cup's height
+    xy_tol: float = 0.008  # [m] aligned above the cup
+    z_tol: float = 0.008  # [m] at a waypoint's height
+    close_time: float = 0.5  # [s] squeeze before lifting
+    place_tol: float = 0.012  # [m] cup centre to region centre before lowering
+
+
+class ScriptedCupExpert:
+    """`Policy` reading privileged state from a `SimWorld`."""
+
+    def __init__(self, world: SimWorld, ik_model: Any, tcp_frame: str,
+                 config: CupExpertConfig | None = None):
+        self.config = config or CupExpertConfig()
+        self._world = world
+        self._ik = PoseIK(ik_model, tcp_frame, rest=world.arm.home)
+        _, self._down = self._ik.fk(world.arm.home)  # hand pointing down, home yaw
+        task = world.task_config
+        self._cup_r = task.cup.radius
+        self._cup_h = task.cup.height
+        self._goal_xy = np.asarray(task.region.center, dtype=np.float64)
+        self._closed_since: float | None = None
+        self.phase = "reach"
+
+    @property
+    def metadata(self) -> PolicyMetadata:
+        c = self.config
+        return PolicyMetadata(name="scripted_cup", chunk=c.chunk, control_hz=c.control_hz,
+                              uses_images=False)
+
+    def reset(self, *, instruction: str, seed: int) -> None:
+        self._closed_since = None
+        self.phase = "reach"
+
+    def infer(self, obs: Observation) -> PolicyOutput:
+        tcp, _ = self._ik.fk(obs.q)
+        cup, _ = self._world.task.cup_pose(self._world.data)
+        waypoint, closure = self._decide(obs, tcp, cup)
+        return PolicyOutput(actions=self._plan(obs.q, tcp, waypoint, closure))
+
+    # --- phase logic ----------------------------------------------------------------
+
+    def _held(self, obs: Observation, tcp: FloatArray, cup: FloatArray) -> bool:
+        d = 2 * self._cup_r
+        between = np.linalg.norm(tcp[:2] - cup[:2]) < 0.02 and abs(tcp[2] - cup[2]) < 0.04
+        return bool(obs.gripper_command > 0.5 and d - 0.012 < obs.gripper_width < d + 0.004
+                    and between)
+
+    def _decide(self, obs: Observation, tcp: FloatArray, cup: FloatArray) -> tuple[FloatArray, float]:
+        c = self.config
+        grasp_z = self._cup_h * c.grasp_height_frac
+        cup_xy = cup[:2]
+        at_goal = np.linalg.norm(cup_xy - self._goal_xy) < c.place_tol + 0.03
+        resting = cup[2] < self._cup_h / 2 + 0.006
+        if obs.gripper_command > 0.5:
+            if self._closed_since is None:
+                self._closed_since = obs.timestamp
+        else:
+            self._closed_since = None
+        if self._held(obs, tcp, cup):
+            return self._carry(obs, tcp, cup, grasp_z, resting)
+        if at_goal and resting and np.linalg.norm(tcp[:2] - cup_xy) < 0.03:
+            if obs.gripper_command > 0.0:
+                self.phase = "release"
+                return tcp.copy(), 0.0
+            self.phase = "retreat"
+            return np.array([tcp[0], tcp[1], c.carry_height + 0.05]), 0.0
+        if obs.gripper_command > 0.5 and obs.gripper_width > 2 * self._cup_r + 0.004:
+            self.phase = "close"  # still closing on the cup
+            return tcp.copy(), 1.0
+        return self._approach(tcp, cup_xy, grasp_z)
+
+    def _approach(self, tcp: FloatArray, cup_xy: FloatArray, grasp_z: float) -> tuple[FloatArray, float]:
+        c = self.config
+        above = np.array([cup_xy[0], cup_xy[1], grasp_z + c.approach_height])
+        aligned = np.linalg.norm(tcp[:2] - cup_xy) < c.xy_tol
+        if aligned and abs(tcp[2] - grasp_z) < c.z_tol:
+            self.phase = "close"
+            return np.array([cup_xy[0], cup_xy[1], grasp_z]), 1.0
+        if aligned and tcp[2] < above[2] + c.z_tol:
+            self.phase = "descend"
+            return np.array([cup_xy[0], cup_xy[1], grasp_z]), 0.0
+        if tcp[2] < above[2] - 0.03 and np.linalg.norm(tcp[:2] - cup_xy) > 0.03:
+            self.phase = "clear"  # low and away from the cup: rise before travelling
+            return np.array([tcp[0], tcp[1], above[2]]), 0.0
+        self.phase = "reach"
+        return above, 0.0
+
+    def _carry(self, obs: Observation, tcp: FloatArray, cup: FloatArray, grasp_z: float,
+               resting: bool) -> tuple[FloatArray, float]:
+        c = self.config
+        if self._closed_since is None or obs.timestamp - self._closed_since < c.close_time:
+            self.phase = "squeeze"
+            return tcp.copy(), 1.0
+        offset = tcp[:2] - cup[:2]  # keep the cup, not the TCP, over the goal
+        goal = self._goal_xy + offset
+        if np.linalg.norm(cup[:2] - self._goal_xy) > c.place_tol:
+            if tcp[2] < c.carry_height - c.z_tol:
+                self.phase = "lift"
+                return np.array([tcp[0], tcp[1], c.carry_height]), 1.0
+            self.phase = "carry"
+            return np.array([goal[0], goal[1], c.carry_height]), 1.0
+        if not resting:
+            self.phase = "lower"
+            return np.array([goal[0], goal[1], grasp_z + 0.002]), 1.0
+        self.phase = "release"
+        return tcp.copy(), 0.0
+
+    # --- motion -----------------------------------------------------------------------
+
+    def _plan(self, q: FloatArray, tcp: FloatArray, waypoint: FloatArray, closure: float) -> FloatArray:
+        c = self.config
+        step = c.speed / c.control_hz
+        delta = waypoint - tcp
+        dist = float(np.linalg.norm(delta))
+        rows = np.empty((c.chunk, 8))
+        q_prev = q
+        for i in range(c.chunk):
+            frac = 1.0 if dist < 1e-9 else min(1.0, (i + 1) * step / dist)
+            q_prev = self._ik.solve(q_prev, tcp + frac * delta, self._down)
+            rows[i, :7] = q_prev
+            rows[i, 7] = closure
+        return rows

@@ -1,0 +1,146 @@
+"""`vlaconf-deploy`: run closed-loop episodes of a task (MuJoCo sim by default).
+
+Exit status: 0 when every episode ran (whatever its outcome), 1 when the run
+failed, 2 for bad configuration or arguments (before any simulation step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from rich.console import Console
+from vlaconf.configs.loader import ConfigError
+from vlaconf.drivers.description import load_robot
+from vlaconf.runtime.config import load_loop_config
+from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec
+from vlaconf.runtime.loop import ControlLoop
+from vlaconf.runtime.sim_stack import POLICIES, build_policy, build_sim_stack
+from vlaconf.runtime.timing import CycleStats
+from vlaconf.sim.task_config import load_task
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="vlaconf-deploy",
+        description="Run a VLA policy closed-loop on a task. The MuJoCo simulation of the FR3, "
+        "its camera and the task scene is the default robot.",
+    )
+    p.add_argument("--task", required=True,
+                   help="task name (configs/tasks/<name>.yaml) or path to a task YAML")
+    p.add_argument("--episodes", type=int, default=3, help="number of episodes (default 3)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the first episode; episode i uses seed+i (default 0)")
+    p.add_argument("--realtime", action="store_true",
+                   help="run on the wall clock (physics on its own thread) instead of lockstep")
+    p.add_argument("--policy", default="scripted", choices=POLICIES,
+                   help="policy to run (default: scripted, the task's scripted expert)")
+    p.add_argument("--robot-config", default="fr3",
+                   help="robot name (configs/robots/<name>.yaml) or path (default fr3)")
+    p.add_argument("--loop-config", default="default",
+                   help="loop settings: name under configs/runtime/ or path (default: default)")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="record every episode to DIR (LeRobotDataset v3 layout, docs/dataset.md)")
+    p.add_argument("--json", type=Path, default=None, metavar="FILE",
+                   help="also write the per-episode results and the summary as JSON")
+    p.add_argument("-v", "--verbose", action="store_true", help="log warnings and details")
+    return p
+
+
+def _episode_line(r: EpisodeResult) -> str:
+    s = r.stats.summary()
+    mark = {True: "[green]success[/]", False: "[red]failure[/]", None: "[yellow]unlabelled[/]"}
+    return (f"episode {r.spec.index:3d} seed {r.spec.seed:5d} {mark[r.success]} "
+            f"steps {r.steps:4d} sim {r.sim_duration_s:5.1f}s wall {r.wall_duration_s:5.2f}s "
+            f"loop p99 {s['overhead_p99_ms']:.2f}ms starved {int(s['starved_cycles'])}"
+            + ("" if r.reason in ("success", "time_limit") else f" [dim]{r.reason}[/]"))
+
+
+def summarize(results: Sequence[EpisodeResult]) -> dict[str, float]:
+    total = CycleStats()
+    for r in results:
+        total.add(r.stats)
+    labelled = [r for r in results if r.success is not None]
+    out = {
+        "episodes": float(len(results)),
+        "success_rate": (sum(bool(r.success) for r in labelled) / len(labelled))
+        if labelled else float("nan"),
+        "mean_steps": sum(r.steps for r in results) / max(1, len(results)),
+        "watchdog_trips": float(sum(r.watchdog_trips for r in results)),
+        "aborted": float(sum(r.reason.startswith("aborted") for r in results)),
+    }
+    out.update(total.summary())
+    return out
+
+
+async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]:
+    robot = load_robot(args.robot_config)
+    task = load_task(args.task)
+    loop_cfg = load_loop_config(args.loop_config)
+    stack = build_sim_stack(robot, task, loop_cfg, realtime=args.realtime)
+    policy = build_policy(args.policy, stack, robot)
+    sinks = []
+    if args.record is not None:
+        from vlaconf.runtime.recorder import EpisodeRecorder
+
+        sinks.append(EpisodeRecorder.for_sim(args.record, stack, loop_cfg, robot.name))
+    loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
+                       clock=stack.clock, env=stack.env, config=loop_cfg, sinks=sinks,
+                       record_images=args.record is not None)
+    results: list[EpisodeResult] = []
+    try:
+        for i in range(args.episodes):
+            spec = EpisodeSpec(index=i, seed=args.seed + i, task=task.name,
+                               instruction=task.instruction, start_pose=robot.home,
+                               time_limit_s=task.time_limit_s)
+            result = await loop.run_episode(spec)
+            results.append(result)
+            console.print(_episode_line(result))
+    finally:
+        loop.close()
+        stack.close()
+        for sink in sinks:
+            sink.close()
+    return results
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    console = Console(highlight=False, soft_wrap=True)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR,
+                        format="%(levelname)s %(name)s: %(message)s")
+    if args.episodes < 1:
+        console.print("[red]error:[/] --episodes must be at least 1", style=None)
+        return 2
+    try:
+        results = asyncio.run(run(args, console))
+    except ConfigError as exc:
+        Console(stderr=True, highlight=False).print(f"[red]config error:[/] {exc}")
+        return 2
+    except KeyboardInterrupt:
+        Console(stderr=True).print("interrupted; the arm was brought to rest")
+        return 1
+    summary = summarize(results)
+    console.print(
+        f"[bold]summary[/] task {args.task}: {len(results)} episodes, "
+        f"success rate {summary['success_rate']:.2f}, mean steps {summary['mean_steps']:.0f}\n"
+        f"  loop overhead p50/p99 {summary['overhead_p50_ms']:.2f}/{summary['overhead_p99_ms']:.2f} ms, "
+        f"inference p50/p99 {summary['inference_p50_ms']:.1f}/{summary['inference_p99_ms']:.1f} ms, "
+        f"starved cycles {int(summary['starved_cycles'])}, "
+        f"watchdog trips {int(summary['watchdog_trips'])}, aborted {int(summary['aborted'])}"
+    )
+    if args.json is not None:
+        args.json.write_text(json.dumps({"summary": summary, "episodes": [
+            {"index": r.spec.index, "seed": r.spec.seed, "success": r.success,
+             "first_success_step": r.first_success_step, "steps": r.steps, "reason": r.reason}
+            for r in results]}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

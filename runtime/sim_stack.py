@@ -1,0 +1,97 @@
+"""Composition of the simulated robot: world, drivers, environment, clock and policy.
+
+The loop sees only the `Arm`/`Gripper`/`Camera` protocols, a `Clock`, an
+`Environment` and a `Policy`; this module is where the sim versions are chosen.
+The hardware composition (franky, pyrealsense2) lives beside it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from vlaconf.drivers.base import Camera
+from vlaconf.drivers.description import RobotDescription
+from vlaconf.drivers.mujoco_arm import MujocoArm
+from vlaconf.drivers.mujoco_camera import MujocoCamera
+from vlaconf.drivers.mujoco_gripper import MujocoGripper
+from vlaconf.policies.base import Policy
+from vlaconf.policies.scripted_cup import ScriptedCupExpert
+from vlaconf.runtime.clock import Clock, LockstepClock, RealtimeClock
+from vlaconf.runtime.config import LoopConfig
+from vlaconf.sim.scene import SCENE_CAMERA, WRIST_CAMERA
+from vlaconf.sim.task_config import TaskConfig
+from vlaconf.sim.world import RealtimeRunner, SimWorld
+
+POLICIES = ("scripted",)
+
+
+class SimEnvironment:
+    """Resets the world per episode and judges success with the task's predicate."""
+
+    def __init__(self, world: SimWorld, runner: RealtimeRunner | None):
+        self.world = world
+        self.runner = runner
+
+    async def reset(self, seed: int) -> None:
+        # Physics must not step while the world is reset, and the runner's time base restarts.
+        if self.runner is not None:
+            self.runner.stop()
+        self.world.reset(seed)
+        if self.runner is not None:
+            self.runner.start()
+
+    def success(self) -> bool | None:
+        return self.world.status().success
+
+    def close(self) -> None:
+        if self.runner is not None:
+            self.runner.stop()
+
+
+@dataclass
+class SimStack:
+    world: SimWorld
+    arm: MujocoArm
+    gripper: MujocoGripper
+    cameras: list[Camera]
+    clock: Clock
+    env: SimEnvironment
+
+    def close(self) -> None:
+        self.env.close()
+        for cam in self.cameras:
+            cam.stop()
+
+
+def build_sim_stack(robot: RobotDescription, task: TaskConfig, loop: LoopConfig, *,
+                    realtime: bool) -> SimStack:
+    world = SimWorld(robot.sim_asset(), task)
+    arm = MujocoArm(world, robot.limits, dynamics_factor=robot.dynamics_factor,
+                    command_timeout=loop.watchdog_timeout_s)
+    gripper = MujocoGripper(world, max_width=robot.gripper_max_width,
+                            max_speed=robot.gripper_max_speed)
+    cameras: list[Camera] = []
+    s = task.cameras.scene
+    if s.enabled:
+        cameras.append(MujocoCamera(world, SCENE_CAMERA, width=s.width, height=s.height,
+                                    fps=s.fps, depth=s.depth, realtime=realtime))
+    wr = task.cameras.wrist
+    if wr.enabled:
+        cameras.append(MujocoCamera(world, WRIST_CAMERA, width=wr.width, height=wr.height,
+                                    fps=wr.fps, depth=wr.depth, realtime=realtime))
+    runner = RealtimeRunner(world) if realtime else None
+    clock: Clock
+    if realtime:
+        clock = RealtimeClock(loop.period, now=lambda: world.time)
+    else:
+        clock = LockstepClock(loop.period, world.advance, lambda: world.time)
+    for cam in cameras:
+        cam.start()
+    return SimStack(world=world, arm=arm, gripper=gripper, cameras=cameras, clock=clock,
+                    env=SimEnvironment(world, runner))
+
+
+def build_policy(name: str, stack: SimStack, robot: RobotDescription) -> Policy:
+    if name == "scripted":
+        return ScriptedCupExpert(stack.world, robot.build_pinocchio(), robot.tcp_frame)
+    raise ValueError(f"unknown policy {name!r} (known: {', '.join(POLICIES)})")

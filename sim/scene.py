@@ -1,0 +1,199 @@
+"""Build the MuJoCo scene with `mujoco.MjSpec`: arm + hand, table, target region, cup, lights, cameras.
+
+The arm's model file is the one the supervisor's Pinocchio model reads (franky-sim's
+FR3), with its joint ranges overwritten from the robot config. Actuation is
+replaced with what the drivers expect:
+
+- arm: position servos (the model's gains) driven with velocity feed-forward
+  (`ctrl = q_d + kv/kp * dq_d`), plus ideal gravity compensation, which is what
+  the FR3's joint impedance controller gives on hardware;
+- gripper: a position servo on the finger tendon with a squeezing gain, because the
+  stock actuator grasps with under 1 N (see FACTS.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from vlaconf.sim.assets import ArmAsset
+from vlaconf.sim.task_config import CamerasConfig, TaskConfig
+
+PHYSICS_DT = 0.002  # [s] the design's physics step
+ARM_PREFIX = ""  # the arm keeps its own names in the world
+GRIPPER_ACTUATOR = "gripper"
+GRIPPER_TENDON = "split"
+# Finger tendon length is the mean finger opening [m]: 0.04 is fully open (80 mm).
+GRIPPER_KP = 1000.0  # [N/m] squeezes a 60 mm cup with about 20 N per finger
+GRIPPER_KV = 30.0
+GRIPPER_CLOSED_TARGET = -0.01  # [m] below zero width so a closed hand keeps squeezing
+TCP_SITE = "tcp"
+SCENE_CAMERA = "scene"
+WRIST_CAMERA = "wrist"
+
+
+@dataclass(frozen=True, kw_only=True)
+class SceneHandles:
+    """Names the drivers and tasks look up in the compiled model."""
+
+    arm_joints: tuple[str, ...]
+    arm_actuators: tuple[str, ...]
+    gripper_actuator: str
+    gripper_tendon: str
+    tcp_site: str
+    finger_bodies: tuple[str, ...]
+    cameras: tuple[str, ...]
+
+
+def _look_at_xyaxes(pos: list[float], lookat: list[float]) -> list[float]:
+    """MuJoCo `xyaxes` for a camera at `pos` looking at `lookat`, image up towards +z."""
+    forward = np.asarray(lookat, dtype=float) - np.asarray(pos, dtype=float)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    if np.linalg.norm(right) < 1e-6:  # looking straight down: image up is +x
+        right = np.cross(forward, [1.0, 0.0, 0.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    return [*right.tolist(), *up.tolist()]
+
+
+def _load_arm(arm: ArmAsset) -> mujoco.MjSpec:
+    if arm.model.suffix == ".urdf":
+        spec = mujoco.MjSpec.from_file(str(arm.model))
+    else:
+        spec = mujoco.MjSpec.from_file(str(arm.model))
+    if arm.mesh_dir is not None:
+        spec.meshdir = str(arm.mesh_dir)
+    return spec
+
+
+def _configure_arm(spec: mujoco.MjSpec, arm: ArmAsset) -> tuple[str, ...]:
+    """Joint ranges from the robot config, gravity compensation, servo actuators."""
+    for name, lo, hi in zip(arm.joints, arm.q_min, arm.q_max, strict=True):
+        joint = spec.joint(name)
+        if joint is None:
+            raise ValueError(f"robot model {arm.model} has no joint {name!r}")
+        joint.range = [float(lo), float(hi)]
+    for body in spec.bodies:
+        body.gravcomp = 1.0
+    names: list[str] = []
+    for act in list(spec.actuators):
+        if act.target in arm.joints:
+            act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+            act.inheritrange = 0.0
+            names.append(act.name)
+        else:
+            spec.delete(act)
+    if len(names) != len(arm.joints):
+        raise ValueError(f"robot model {arm.model} lacks a position actuator per arm joint")
+    return tuple(names)
+
+
+def _add_gripper(spec: mujoco.MjSpec, arm: ArmAsset) -> tuple[str, ...]:
+    hand = spec.body(arm.hand_body)
+    if hand is None:
+        raise ValueError(f"robot model {arm.model} has no hand body {arm.hand_body!r}")
+    hand.add_site(name=TCP_SITE, pos=[0, 0, arm.tcp_offset], size=[0.004, 0, 0],
+                  rgba=[1, 0, 0, 0.0], group=4)
+    act = spec.add_actuator(name=GRIPPER_ACTUATOR, target=GRIPPER_TENDON,
+                            trntype=mujoco.mjtTrn.mjTRN_TENDON)
+    act.set_to_position(kp=GRIPPER_KP, kv=GRIPPER_KV)
+    act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    act.ctrlrange = [GRIPPER_CLOSED_TARGET, arm.gripper_max_width / 2]
+    act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    # The tendon splits its force over two fingers; 2 x max force keeps each at the hand's.
+    act.forcerange = [-2 * arm.gripper_max_force, 2 * arm.gripper_max_force]
+    fingers = tuple(b.name for b in hand.bodies)
+    for geom in spec.geoms:
+        if geom.parent.name in fingers and geom.contype != 0:
+            geom.friction = [1.5, 0.02, 0.001]
+            geom.condim = 4
+            geom.priority = 2
+    return fingers
+
+
+def _add_environment(spec: mujoco.MjSpec, task: TaskConfig) -> None:
+    world = spec.worldbody
+    spec.option.timestep = PHYSICS_DT
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = 10.0
+    spec.visual.global_.offwidth = 1920
+    spec.visual.global_.offheight = 1080
+    spec.visual.quality.shadowsize = 0  # shadows cost 5x per frame on llvmpipe (FACTS.md)
+    spec.visual.map.znear = 0.01
+    world.add_light(name="key", pos=[0.8, -0.6, 2.0], dir=[-0.3, 0.3, -1.0],
+                    diffuse=[0.7, 0.7, 0.7], castshadow=False)
+    world.add_light(name="fill", pos=[-0.5, 0.8, 2.0], dir=[0.3, -0.3, -1.0],
+                    diffuse=[0.35, 0.35, 0.35], castshadow=False)
+    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1],
+                   pos=[0, 0, -0.76], rgba=[0.35, 0.36, 0.38, 1])
+    t = task.table
+    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX,
+                   size=[t.half_size[0], t.half_size[1], 0.02],
+                   pos=[t.center[0], t.center[1], -0.02], rgba=t.rgba, friction=[0.8, 0.01, 0.001])
+    r = task.region
+    # A flat decal: drawn on the table, never touched (the cup rests on the table box).
+    world.add_geom(name="target_region", type=mujoco.mjtGeom.mjGEOM_BOX,
+                   size=[r.half_size[0], r.half_size[1], 0.0005],
+                   pos=[r.center[0], r.center[1], 0.0006], rgba=r.rgba, contype=0, conaffinity=0)
+
+
+def _add_cup(spec: mujoco.MjSpec, task: TaskConfig) -> None:
+    c = task.cup
+    body = spec.worldbody.add_body(name="cup", pos=[0.5, 0.2, c.height / 2])
+    body.add_freejoint(name="cup_free")
+    body.add_geom(name="cup_body", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                  size=[c.radius, c.height / 2, 0], mass=c.mass, rgba=c.colors[0],
+                  friction=[c.friction, 0.01, 0.001], condim=4)
+    # Rim and handle are drawn only; the grasp is on the body.
+    body.add_geom(name="cup_rim", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                  size=[c.radius * 1.04, 0.004, 0], pos=[0, 0, c.height / 2 - 0.004],
+                  rgba=[0.95, 0.95, 0.95, 1], contype=0, conaffinity=0, mass=0)
+    body.add_geom(name="cup_handle", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                  fromto=[c.radius, 0, c.height * 0.3, c.radius + 0.02, 0, 0],
+                  size=[0.006, 0, 0], rgba=c.colors[0], contype=0, conaffinity=0, mass=0)
+
+
+def _add_cameras(spec: mujoco.MjSpec, cams: CamerasConfig, arm: ArmAsset) -> tuple[str, ...]:
+    names = []
+    s = cams.scene
+    if s.enabled:
+        spec.worldbody.add_camera(name=SCENE_CAMERA, pos=s.pos, fovy=s.fovy_deg,
+                                  xyaxes=_look_at_xyaxes(s.pos, s.lookat))
+        names.append(SCENE_CAMERA)
+    w = cams.wrist
+    if w.enabled:
+        hand = spec.body(arm.hand_body)
+        # Behind the fingers, looking along the hand's z axis (the approach direction).
+        hand.add_camera(name=WRIST_CAMERA, pos=[0.05, 0, 0.04], fovy=w.fovy_deg,
+                        xyaxes=[0, -1, 0, 1, 0, 0])
+        names.append(WRIST_CAMERA)
+    return tuple(names)
+
+
+def build_scene(arm: ArmAsset, task: TaskConfig) -> tuple[mujoco.MjSpec, SceneHandles]:
+    """The task's full scene as an `MjSpec` (not compiled) and the names drivers need."""
+    spec = _load_arm(arm)
+    actuators = _configure_arm(spec, arm)
+    fingers = _add_gripper(spec, arm)
+    _add_environment(spec, task)
+    _add_cup(spec, task)
+    cameras = _add_cameras(spec, task.cameras, arm)
+    handles = SceneHandles(
+        arm_joints=arm.joints,
+        arm_actuators=actuators,
+        gripper_actuator=GRIPPER_ACTUATOR,
+        gripper_tendon=GRIPPER_TENDON,
+        tcp_site=TCP_SITE,
+        finger_bodies=fingers,
+        cameras=cameras,
+    )
+    return spec, handles
+
+
+def tilt_deg(xmat: np.ndarray) -> float:
+    """Angle between a body's z axis (row-major 3x3 `xmat`) and world z [deg]."""
+    return math.degrees(math.acos(float(np.clip(xmat.reshape(3, 3)[2, 2], -1.0, 1.0))))

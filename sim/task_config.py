@@ -1,0 +1,122 @@
+"""Task configs (`configs/tasks/<name>.yaml`), validated on load.
+
+Positions are in the world frame [m]: origin at the robot base on the table top,
+x forward (away from the robot base), y to the robot's left, z up. Angles in rad
+unless a key says deg. Times in s.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, model_validator
+from vlaconf.configs.loader import StrictModel, builtin_path, load_model
+
+Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Rgba = Annotated[list[Annotated[float, Field(ge=0, le=1)]], Field(min_length=4, max_length=4)]
+Range = Annotated[list[float], Field(min_length=2, max_length=2)]
+Positive = Annotated[float, Field(gt=0)]
+
+
+def _check_range(name: str, r: list[float]) -> None:
+    if r[0] > r[1]:
+        raise ValueError(f"{name} must be [low, high] with low <= high, got {r}")
+
+
+class TableConfig(StrictModel):
+    # Half extents of the table top [m]; the robot base stands on it at the origin.
+    half_size: Vec2 = [0.75, 0.8]
+    center: Vec2 = [0.35, 0.0]
+    rgba: Rgba = [0.62, 0.55, 0.45, 1.0]
+
+
+class RegionConfig(StrictModel):
+    """The black target area on the table."""
+
+    center: Vec2
+    half_size: Annotated[list[Positive], Field(min_length=2, max_length=2)]
+    rgba: Rgba = [0.02, 0.02, 0.02, 1.0]
+
+
+class CupConfig(StrictModel):
+    radius: Annotated[float, Field(gt=0.01, le=0.038)]  # the Franka Hand opens to 80 mm
+    height: Annotated[float, Field(gt=0.02, le=0.2)]
+    mass: Annotated[float, Field(gt=0, le=1.0)]
+    friction: Annotated[float, Field(gt=0, le=3.0)] = 1.0
+    x_range: Range
+    y_range: Range
+    yaw_range: Range = [-3.1416, 3.1416]
+    # Colours the cup is drawn from; one per episode, chosen by the seed.
+    colors: Annotated[list[Rgba], Field(min_length=1)]
+
+    @model_validator(mode="after")
+    def _ranges(self) -> CupConfig:
+        for name in ("x_range", "y_range", "yaw_range"):
+            _check_range(name, getattr(self, name))
+        return self
+
+
+class CameraConfig(StrictModel):
+    """A camera looking from `pos` at `lookat`; vertical field of view in deg."""
+
+    enabled: bool = True
+    pos: Vec3
+    lookat: Vec3
+    # The L515's colour stream has a 70 x 43 deg field of view.
+    fovy_deg: Annotated[float, Field(gt=5, lt=150)] = 43.0
+    # Internal render size [px]; the policy resizes what it needs.
+    width: Annotated[int, Field(ge=16, le=1920)] = 320
+    height: Annotated[int, Field(ge=16, le=1080)] = 180
+    depth: bool = True
+    fps: Annotated[float, Field(gt=0, le=120)] = 30.0
+
+
+class WristCameraConfig(StrictModel):
+    enabled: bool = False
+    fovy_deg: Annotated[float, Field(gt=5, lt=150)] = 70.0
+    width: Annotated[int, Field(ge=16, le=1920)] = 160
+    height: Annotated[int, Field(ge=16, le=1080)] = 120
+    depth: bool = False
+    fps: Annotated[float, Field(gt=0, le=120)] = 30.0
+
+
+class CamerasConfig(StrictModel):
+    scene: CameraConfig
+    wrist: WristCameraConfig = WristCameraConfig()
+
+
+class CupSuccessConfig(StrictModel):
+    # Upright: the cup's axis within this angle of vertical.
+    max_tilt_deg: Annotated[float, Field(gt=0, le=90)] = 15.0
+    # Released: no finger touches the cup and the cup rests on the table (z of its bottom).
+    max_bottom_height: Annotated[float, Field(gt=0, le=0.1)] = 0.01
+    # Inside: the cup's centre inside the region shrunk by this margin [m].
+    region_margin: Annotated[float, Field(ge=0, le=0.1)] = 0.0
+
+
+class CupOnTableConfig(StrictModel):
+    name: Literal["cup_on_table"]
+    instruction: str = Field(min_length=1)
+    paraphrases: list[str] = []
+    # Episode time limit [s]; the episode ends at success or here.
+    time_limit_s: Annotated[float, Field(gt=0, le=600)] = 30.0
+    # Joint noise added to the robot's start pose per episode [rad, uniform +-].
+    start_pose_noise: Annotated[float, Field(ge=0, le=0.3)] = 0.0
+    table: TableConfig = TableConfig()
+    region: RegionConfig
+    cup: CupConfig
+    cameras: CamerasConfig
+    success: CupSuccessConfig = CupSuccessConfig()
+
+
+TaskConfig = CupOnTableConfig
+
+
+def load_task(name_or_path: str | Path) -> TaskConfig:
+    """Load a shipped task by name or a task YAML by path."""
+    path = Path(name_or_path)
+    if path.suffix not in (".yaml", ".yml"):
+        path = builtin_path("tasks", str(name_or_path))
+    return load_model(CupOnTableConfig, path)
