@@ -1,0 +1,178 @@
+"""Batch-1 numpy fast path of `VLAConfNet`, exact up to float32 rounding.
+
+Three exact rewrites make it cheap on one core:
+- the input normalisation is folded into the first linear maps;
+- M_mix's last Linear and W_proj's Linear (no activation between) are one matrix;
+- the step conditioning depends only on k_hat in [0, K), so (1 + gamma), beta and
+  the gate, with the post-LN affine folded in, are tables of shape (K, nb, proj_dim);
+and the trained and prior branches run stacked (nb = 2) in one batched matmul.
+The prior's output normalisation is folded into its last coin layer.
+"""
+
+from __future__ import annotations
+
+from typing import cast
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import nn
+
+from .config import HeadConfig
+from .model import Branch, VLAConfNet
+
+F32 = npt.NDArray[np.float32]
+_LN_EPS = 1e-5  # torch.nn.LayerNorm's default eps, used by every LN in Branch
+
+
+def _np(t: torch.Tensor) -> npt.NDArray[np.float64]:
+    return t.detach().to(torch.float64).cpu().numpy()
+
+
+def _linear(m: nn.Module) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    assert isinstance(m, nn.Linear)
+    assert m.bias is not None
+    return _np(m.weight), _np(m.bias)
+
+
+def _branch_arrays(
+    br: Branch, cfg: HeadConfig, mean: npt.NDArray[np.float64], std: npt.NDArray[np.float64]
+) -> dict[str, npt.NDArray[np.float64]]:
+    """float64 folded weights of one branch (normalisation folded into layer 1)."""
+    vl = cfg.visual_dim + cfg.language_dim
+    out: dict[str, npt.NDArray[np.float64]] = {}
+    w, b = _linear(br.state[0])
+    w_n = w / std[vl:]
+    out["s1_w"], out["s1_b"] = w_n, b - w_n @ mean[vl:]
+    out["s2_w"], out["s2_b"] = _linear(br.state[2])
+    w, b = _linear(br.mix[0])
+    w_vl = w[:, :vl] / std[:vl]
+    out["vl_w"], out["vl_b"] = w_vl, b - w_vl @ mean[:vl]
+    out["mx_w"] = w[:, vl:]
+    w2, b2 = _linear(br.mix[2])
+    wp, bp = _linear(br.proj[0])
+    out["pm_w"], out["pm_b"] = wp @ w2, wp @ b2 + bp
+    ln = br.proj[1]
+    assert isinstance(ln, nn.LayerNorm)
+    out["ln_w"], out["ln_b"] = _np(ln.weight), _np(ln.bias)
+    out["c1_w"], out["c1_b"] = _linear(br.coin[0])
+    out["c2_w"], out["c2_b"] = _linear(br.coin[2])
+    if cfg.use_step:
+        with torch.no_grad():
+            steps = torch.arange(1, cfg.step_horizon + 1)
+            gamma, beta, eta = (_np(t) for t in br.conditioning(steps))
+        pw, pb = _np(br.post_ln.weight), _np(br.post_ln.bias)
+        out["t_g"], out["t_b"] = 1.0 + gamma, beta
+        out["t_ew"], out["t_eb"], out["t_c"] = eta * pw, eta * pb, 1.0 - eta
+    return out
+
+
+def _block_diag(blocks: list[npt.NDArray[np.float64]]) -> npt.NDArray[np.float64]:
+    """Block-diagonal matrix of per-branch weights (each (out, in))."""
+    rows = sum(b.shape[0] for b in blocks)
+    cols = sum(b.shape[1] for b in blocks)
+    out = np.zeros((rows, cols))
+    r = c = 0
+    for b in blocks:
+        out[r : r + b.shape[0], c : c + b.shape[1]] = b
+        r, c = r + b.shape[0], c + b.shape[1]
+    return out
+
+
+def _centre(
+    w: npt.NDArray[np.float64], b: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Fold LayerNorm's mean subtraction into the Linear (w, b) that feeds it."""
+    return w - w.mean(axis=0, keepdims=True), b - b.mean()
+
+
+def _f32(a: npt.NDArray[np.float64]) -> F32:
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+class FastScorer:
+    """s_k for one observation of pooled features, in numpy float32.
+
+    All branch activations are flat (nb * width,) vectors and every per-branch
+    Linear is one block-diagonal matvec: numpy's per-call overhead (~1 us), not
+    arithmetic, dominates at these sizes. Not thread-safe (no shared buffers, but
+    one instance per control loop is the intended use).
+    """
+
+    def __init__(self, net: VLAConfNet) -> None:
+        cfg = net.cfg
+        self.cfg = cfg
+        mean, std = _np(net.in_mean), _np(net.in_std)
+        brs = [_branch_arrays(net.head, cfg, mean, std)]
+        if cfg.use_prior:
+            prior = _branch_arrays(net.prior, cfg, mean, std)
+            mu, sd = _np(net.prior_mean), _np(net.prior_std)
+            prior["c2_w"] = prior["c2_w"] / sd[:, None]
+            prior["c2_b"] = (prior["c2_b"] - mu) / sd
+            brs.append(prior)
+        self.nb = len(brs)
+        self._vl = cfg.visual_dim + cfg.language_dim
+        self._avg = np.full((cfg.proj_dim, 1), 1.0 / cfg.proj_dim, dtype=np.float32)
+
+        def cat(key: str) -> F32:
+            return _f32(np.concatenate([b[key] for b in brs]))
+
+        def diag(key: str) -> F32:
+            return _f32(_block_diag([b[key] for b in brs]))
+
+        self.s1_w, self.s1_b = cat("s1_w"), cat("s1_b")
+        self.s2_w, self.s2_b = diag("s2_w"), cat("s2_b")
+        # m1 = [W_vl | blockdiag(W_mx)] @ [vl; s2]: the pooled input is shared.
+        self.m1_w = _f32(
+            np.concatenate(
+                [np.concatenate([b["vl_w"] for b in brs]), _block_diag([b["mx_w"] for b in brs])],
+                axis=1,
+            )
+        )
+        self.m1_b = cat("vl_b")
+        centred = [_centre(b["pm_w"], b["pm_b"]) for b in brs]
+        self.pm_w = _f32(_block_diag([w for w, _ in centred]))
+        self.pm_b = _f32(np.concatenate([b for _, b in centred]))
+        self.ln_w, self.ln_b = cat("ln_w"), cat("ln_b")
+        self.c1_w, self.c1_b = diag("c1_w"), cat("c1_b")
+        # The branches' coin outputs are summed: [W_head | W_prior] @ [c1_h; c1_p].
+        self.c2_w = _f32(np.concatenate([b["c2_w"] for b in brs], axis=1))
+        self.c2_b = _f32(sum((b["c2_b"] for b in brs), np.zeros(cfg.coin_dim)))
+        if cfg.use_step:
+            # (K, nb * proj_dim) tables indexed by k_hat.
+            self.t_g, self.t_b = cat_t(brs, "t_g"), cat_t(brs, "t_b")
+            self.t_ew, self.t_eb, self.t_c = (
+                cat_t(brs, "t_ew"),
+                cat_t(brs, "t_eb"),
+                cat_t(brs, "t_c"),
+            )
+
+    def _ln(self, hc: F32) -> F32:
+        """Normalise already-centred (nb * n,) segments to unit variance."""
+        h2 = hc.reshape(self.nb, -1)
+        inv = 1.0 / np.sqrt((h2 * h2) @ self._avg + _LN_EPS)
+        return cast(F32, (h2 * inv).reshape(-1))
+
+    def coin(self, vl: F32, proprio: F32, step: int) -> F32:
+        """v_k (d,) from the raw pooled [h^v; h^l] (D_v + D_l,), proprio (D_p,), 1-based step."""
+        s1 = np.maximum(self.s1_w @ proprio + self.s1_b, 0.0)
+        s2 = np.maximum(self.s2_w @ s1 + self.s2_b, 0.0)
+        m1 = np.maximum(self.m1_w @ np.concatenate((vl, s2)) + self.m1_b, 0.0)
+        h = np.tanh(self._ln(self.pm_w @ m1 + self.pm_b) * self.ln_w + self.ln_b)
+        if self.cfg.use_step:
+            k = min(max(int(step) - 1, 0), self.cfg.step_horizon - 1)
+            g = self.t_g[k] * h + self.t_b[k]
+            g = self._ln(g - (g.reshape(self.nb, -1) @ self._avg).repeat(self.cfg.proj_dim))
+            h = self.t_ew[k] * g + self.t_eb[k] + self.t_c[k] * h
+        c1 = np.maximum(self.c1_w @ h + self.c1_b, 0.0)
+        return self.c2_w @ c1 + self.c2_b  # type: ignore[no-any-return]
+
+    def score(self, vl: F32, proprio: F32, step: int) -> float:
+        """s_k = ||v_k||^2 (a float, no unit) for one observation."""
+        v = self.coin(vl, proprio, step)
+        return float(v @ v)
+
+
+def cat_t(brs: list[dict[str, npt.NDArray[np.float64]]], key: str) -> F32:
+    """(K, nb * n) step table: each branch's (K, n) table side by side."""
+    return _f32(np.concatenate([b[key] for b in brs], axis=1))
