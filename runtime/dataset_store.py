@@ -44,7 +44,7 @@ from .dataset_meta import (
     write_parquet,
 )
 from .dataset_schema import VideoKey, table_columns
-from .dataset_stats import ImageStats, Stats, aggregate, episode_stats, stats_json
+from .dataset_stats import Stats, aggregate, episode_stats, stats_json
 from .dataset_video import rebuild, remux
 
 START_FILE = "episode.json"
@@ -124,7 +124,7 @@ class Store:
         return self.tasks.index(instruction)
 
     def commit(self, directory: Path, start: Mapping[str, Any], steps: Any, *, clean: bool,
-               image_stats: Mapping[str, ImageStats], success: bool | None,
+               image_stats: Stats, success: bool | None,
                first_success_step: int | None, extra: Mapping[str, Any]) -> EpisodeInfo:
         """Finalise the in-flight ``directory`` holding ``steps`` into a committed episode.
 
@@ -148,18 +148,18 @@ class Store:
         return episode
 
     def _finish_videos(self, directory: Path, index: int, length: int, clean: bool,
-                       image_stats: Mapping[str, ImageStats]) -> tuple[Stats, int]:
+                       image_stats: Stats) -> tuple[Stats, int]:
         stats: Stats = {}
         lost = 0
         for video in self.layout.videos:
             src = directory / f"{video.name}.mp4"
             dst = self.root / self.layout.video_path(video.name, index)
             if clean and _remux_into(src, dst) == length:
-                stats[video.name] = image_stats[video.name].result(length)
+                stats[video.name] = image_stats[video.name]
                 continue
             filled, rebuilt_stats = _rebuild_into(src, dst, video, self.layout.fps, length,
                                                   self.video_options)
-            stats[video.name] = rebuilt_stats.result(length)
+            stats[video.name] = rebuilt_stats
             lost = max(lost, filled)
         return stats, lost
 
@@ -183,9 +183,9 @@ def _remux_into(src: Path, dst: Path) -> int:
 
 
 def _rebuild_into(src: Path, dst: Path, video: VideoKey, fps: int, length: int,
-                  options: Mapping[str, str]) -> tuple[int, ImageStats]:
+                  options: Mapping[str, str]) -> tuple[int, dict[str, list[float]]]:
     """Rebuild ``src`` into ``dst`` atomically (see :func:`rebuild`)."""
-    out: list[tuple[int, ImageStats]] = []
+    out: list[tuple[int, dict[str, list[float]]]] = []
     atomic_write(dst, lambda path: out.append(rebuild(src, path, video, fps=fps, length=length,
                                                       options=options)))
     return out[0]

@@ -117,13 +117,19 @@ def test_cut_step_log_keeps_complete_steps(tmp_path: Path) -> None:
     log = next((tmp_path / ".inflight").glob("episode-*")) / "steps.arrows"
     size = log.stat().st_size
     os.truncate(log, size - 40)  # as if the kill hit the middle of the 12th write
+    video = log.with_name(helpers["SCENE"].name + ".mp4")
+    os.truncate(video, video.stat().st_size // 2)  # and the encoder had written half
     with DatasetWriter(tmp_path, schema=helpers["SCHEMA"], fps=15, robot_type="fr3",
                        video_keys=(helpers["SCENE"],)) as writer:
         assert writer.recovered == (1,)
         assert writer.episodes[1].length == 11
     reader = DatasetReader(tmp_path)
     check_steps(reader, 1, 11)
-    assert len(reader.read_frames(1, helpers["SCENE"].name)) == 11
+    frames = reader.read_frames(1, helpers["SCENE"].name)
+    lost = reader.episode(1).lost_video_frames
+    assert len(frames) == 11 and 0 < lost < 11
+    for i in range(11 - lost, 11):  # the gap repeats the last frame that survived
+        assert np.abs(frames[i].astype(np.int16) - frames[10 - lost]).mean() < 1.0
 
 
 @pytest.mark.parametrize("mode", ["pause"])
