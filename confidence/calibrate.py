@@ -54,7 +54,7 @@ def aggregate(scores: npt.ArrayLike, how: Aggregate) -> FloatArray:
 def platt_apply(params: PlattParams, u: npt.ArrayLike) -> FloatArray:
     """p = sigmoid(-a * u + b), elementwise, float64."""
     z = -params.a * np.asarray(u, dtype=np.float64) + params.b
-    return 1.0 / (1.0 + np.exp(-z))
+    return cast(FloatArray, np.exp(-np.logaddexp(0.0, -z)))  # overflow-free sigmoid
 
 
 def platt_scalar(params: PlattParams, u: float) -> float:

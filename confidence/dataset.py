@@ -1,17 +1,23 @@
-"""Episode datasets on disk: the LeRobotDataset v3 layout the project records.
+"""Episode datasets on disk, in the project's recording layout (LeRobotDataset v3).
 
-  DIR/meta/info.json                         codebase_version "v3.0", fps, features
-  DIR/meta/tasks.parquet                     task_index, task
-  DIR/meta/episodes/chunk-000/file-000.parquet
-      episode_index, length, tasks, success, first_success_step (-1 = none), uid
-  DIR/data/chunk-*/file-*.parquet            one row per step:
-      index, episode_index, frame_index, timestamp, task_index, observation.state,
-      observation.features.visual, observation.features.language (pooled, float32)
+The estimator reads the recorder's files (`runtime/dataset_*.py`, `docs/dataset.md`)
+without importing the runtime:
 
-The estimator reads observation.state as proprio and the two feature columns; it
-ignores other columns (actions, command source, ...). The reader validates the
-schema and raises DatasetError naming the missing file, column or episode.
-Column names live in `COLUMNS` so they follow `docs/dataset.md` in one place.
+  meta/info.json          "features" must declare observation.state and the two
+                          pooled feature columns below, each {"shape": [n]}
+  meta/episodes/chunk-000/file-000.parquet
+                          episode_index, length, task_name, success (null =
+                          unknown), first_success_step (a frame_index, null = never),
+                          extra (JSON; an "uid" there overrides the code id)
+  data/chunk-*/file-*.parquet
+                          episode_index, frame_index, observation.state,
+                          features.visual, features.language (float32 lists)
+
+Proprio is observation.state. The feature columns are what the estimator adds to
+a recording (pooled visual / language token states of the policy's tap).
+Episodes whose success is unknown (interrupted) are skipped. `write` produces
+the same files minus the recorder's statistics and videos; `read` raises
+DatasetError naming the missing file, column or episode.
 """
 
 from __future__ import annotations
@@ -25,152 +31,156 @@ import numpy as np
 
 from .episodes import Episode
 
-COLUMNS = {
-    "state": "observation.state",
-    "visual": "observation.features.visual",
-    "language": "observation.features.language",
-}
-EPISODE_COLUMNS = ("episode_index", "length", "success", "first_success_step")
-STEP_COLUMNS = ("episode_index", "frame_index", *COLUMNS.values())
+STATE, VISUAL, LANGUAGE = "observation.state", "features.visual", "features.language"
+FEATURES = {"proprio": STATE, "visual": VISUAL, "language": LANGUAGE}
+EPISODE_COLUMNS = ("episode_index", "length", "task_name", "success", "first_success_step")
+STEP_COLUMNS = ("episode_index", "frame_index", STATE, VISUAL, LANGUAGE)
+EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
+CHUNK_SIZE = 1000  # episodes per data chunk directory, as the recorder and LeRobot
 
 
 class DatasetError(ValueError):
     """A dataset that cannot be read; the message names what is missing or wrong."""
 
 
-def _pa() -> Any:
-    import pyarrow as pa
+def _pq() -> Any:
     import pyarrow.parquet as pq
 
-    return pa, pq
+    return pq
 
 
-def _feature(dim: int) -> dict[str, Any]:
-    return {"dtype": "float32", "shape": [dim]}
+def _data_path(index: int) -> str:
+    chunk, file = divmod(index, CHUNK_SIZE)
+    return f"data/chunk-{chunk:03d}/file-{file:03d}.parquet"
 
 
-def write(root: str | Path, episodes: Sequence[Episode], *, fps: float = 15.0) -> None:
-    """Write episodes (overwrites DIR's meta/ and data/chunk-000)."""
-    pa, pq = _pa()
+def _episode_table(e: Episode, index: int, start: int) -> Any:
+    import pyarrow as pa
+
+    n = e.length
+
+    def vec(a: np.ndarray) -> Any:
+        return pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1), pa.float32()), a.shape[1])
+
+    return pa.table({
+        STATE: vec(e.proprio), "timestamp": pa.array(np.arange(n) / 15.0, pa.float32()),
+        "frame_index": pa.array(np.arange(n), pa.int64()),
+        "episode_index": pa.array(np.full(n, index), pa.int64()),
+        "index": pa.array(start + np.arange(n), pa.int64()),
+        "task_index": pa.array(np.zeros(n, np.int64)), VISUAL: vec(e.visual),
+        LANGUAGE: vec(e.language),
+    })
+
+
+def write(root: str | Path, episodes: Sequence[Episode], *, fps: int = 15) -> None:
+    """Write episodes as a new dataset at `root` (one data file per episode)."""
+    import pyarrow as pa
+
     root = Path(root)
-    tasks = sorted({e.task for e in episodes})
-    task_index = {t: i for i, t in enumerate(tasks)}
-    rows: dict[str, list[Any]] = {k: [] for k in ("index", "episode_index", "frame_index",
-                                                  "timestamp", "task_index", *COLUMNS.values())}
-    meta: dict[str, list[Any]] = {k: [] for k in (*EPISODE_COLUMNS, "tasks", "uid")}
-    index = 0
-    for ei, e in enumerate(episodes):
-        for k in range(e.length):
-            rows["index"].append(index)
-            rows["episode_index"].append(ei)
-            rows["frame_index"].append(k)
-            rows["timestamp"].append(k / fps)
-            rows["task_index"].append(task_index[e.task])
-            rows[COLUMNS["state"]].append(e.proprio[k].tolist())
-            rows[COLUMNS["visual"]].append(e.visual[k].tolist())
-            rows[COLUMNS["language"]].append(e.language[k].tolist())
-            index += 1
-        for key, val in (("episode_index", ei), ("length", e.length), ("success", e.success),
-                         ("first_success_step", e.first_success_step or -1), ("tasks", [e.task]),
-                         ("uid", e.uid)):
-            meta[key].append(val)
-    f32 = pa.list_(pa.float32())
-    schema = {c: f32 for c in COLUMNS.values()}
-    (root / "data/chunk-000").mkdir(parents=True, exist_ok=True)
-    (root / "meta/episodes/chunk-000").mkdir(parents=True, exist_ok=True)
-    table = pa.table({k: pa.array(v, type=schema.get(k)) for k, v in rows.items()})
-    pq.write_table(table, root / "data/chunk-000/file-000.parquet")
-    pq.write_table(pa.table(meta), root / "meta/episodes/chunk-000/file-000.parquet")
-    pq.write_table(pa.table({"task_index": list(range(len(tasks))), "task": tasks}),
-                   root / "meta/tasks.parquet")
+    if (root / "meta/info.json").exists():
+        raise DatasetError(f"{root}: a dataset already exists there")
+    pq = _pq()
+    rows: dict[str, list[Any]] = {k: [] for k in (*EPISODE_COLUMNS, "tasks", "instruction",
+                                                  "dataset_from_index", "dataset_to_index", "extra")}
+    start = 0
+    for i, e in enumerate(episodes):
+        path = root / _data_path(i)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(_episode_table(e, i, start), path)
+        fs = None if e.first_success_step is None else e.first_success_step - 1
+        for key, val in (("episode_index", i), ("length", e.length), ("task_name", e.task),
+                         ("success", e.success), ("first_success_step", fs), ("tasks", [e.task]),
+                         ("instruction", e.task), ("dataset_from_index", start),
+                         ("dataset_to_index", start + e.length),
+                         ("extra", json.dumps({"uid": e.uid}))):
+            rows[key].append(val)
+        start += e.length
+    (root / EPISODES_PATH).parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.table(rows), root / EPISODES_PATH)
     e0 = episodes[0]
+    shapes = {STATE: e0.proprio.shape[1], VISUAL: e0.visual.shape[1], LANGUAGE: e0.language.shape[1]}
     info = {
-        "codebase_version": "v3.0",
-        "fps": fps,
-        "total_episodes": len(episodes),
-        "total_frames": index,
-        "total_tasks": len(tasks),
-        "features": {
-            COLUMNS["state"]: _feature(e0.proprio.shape[1]),
-            COLUMNS["visual"]: _feature(e0.visual.shape[1]),
-            COLUMNS["language"]: _feature(e0.language.shape[1]),
-        },
+        "codebase_version": "v3.0", "fps": fps, "total_episodes": len(episodes),
+        "total_frames": start,
+        "features": {k: {"dtype": "float32", "shape": [n], "names": None} for k, n in shapes.items()},
     }
     (root / "meta/info.json").write_text(json.dumps(info, indent=2))
 
 
-def _read_table(pq: Any, paths: list[Path], what: str) -> Any:
-    if not paths:
-        raise DatasetError(f"dataset has no {what} parquet files")
-    try:
-        import pyarrow as pa
-
-        return pa.concat_tables([pq.read_table(p) for p in paths])
-    except Exception as exc:
-        raise DatasetError(f"cannot read {what} parquet ({exc})") from exc
-
-
-def _need(table: Any, cols: Sequence[str], where: str) -> None:
-    for c in cols:
-        if c not in table.column_names:
-            raise DatasetError(f"{where} is missing column '{c}'")
-
-
-def _info(root: Path) -> dict[str, Any]:
+def _info_dims(root: Path) -> dict[str, int]:
     path = root / "meta/info.json"
     if not path.is_file():
         raise DatasetError(f"{root}: not an episode dataset (meta/info.json is missing)")
-    info: dict[str, Any] = json.loads(path.read_text())
-    for key in ("codebase_version", "features"):
-        if key not in info:
-            raise DatasetError(f"{path}: missing field '{key}'")
-    for col in COLUMNS.values():
-        if col not in info["features"]:
-            raise DatasetError(f"{path}: features has no '{col}' (the estimator needs it)")
-    return info
-
-
-def _matrix(values: list[Any], dim: int, col: str, ep: int) -> np.ndarray:
     try:
-        arr = np.asarray(values, dtype=np.float32)
-    except ValueError as exc:
-        raise DatasetError(f"episode {ep}: column '{col}' has ragged rows") from exc
-    if arr.ndim != 2 or arr.shape[1] != dim:
-        raise DatasetError(f"episode {ep}: column '{col}' rows have shape {arr.shape[1:]}, "
-                           f"info.json says [{dim}]")
-    return arr
+        info = json.loads(path.read_text())
+        features = info["features"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise DatasetError(f"{path}: field 'features' is missing or not JSON ({exc})") from exc
+    dims = {}
+    for key, col in FEATURES.items():
+        if col not in features:
+            raise DatasetError(f"{path}: features has no '{col}' column (the estimator needs it)")
+        dims[key] = int(features[col]["shape"][0])
+    return dims
+
+
+def _read(path: Path, columns: Sequence[str]) -> Any:
+    if not path.is_file():
+        raise DatasetError(f"{path}: file is missing")
+    try:
+        table = _pq().read_table(path)
+    except Exception as exc:  # pyarrow raises several types for a damaged file
+        raise DatasetError(f"{path}: not a readable parquet file ({exc})") from exc
+    for c in columns:
+        if c not in table.column_names:
+            raise DatasetError(f"{path}: column '{c}' is missing")
+    return table
+
+
+def _matrix(table: Any, col: str, dim: int, path: Path) -> np.ndarray:
+    arr = table.column(col).combine_chunks()
+    flat = np.array(arr.flatten().to_numpy(zero_copy_only=False), dtype=np.float32)  # writable
+    if len(flat) != dim * table.num_rows:
+        raise DatasetError(f"{path}: column '{col}' rows are not {dim} wide as info.json says")
+    return flat.reshape(table.num_rows, dim)
+
+
+def _uid(extra: Any, task: str, index: int) -> str:
+    try:
+        uid = json.loads(extra or "{}").get("uid")
+    except (json.JSONDecodeError, AttributeError):
+        uid = None
+    return str(uid) if uid else f"{task}/{index}"
 
 
 def read(root: str | Path) -> list[Episode]:
-    """Read and validate every episode of a dataset."""
-    _, pq = _pa()
+    """Every episode with a known outcome, validated against meta/info.json."""
     root = Path(root)
-    info = _info(root)
-    dims = {k: int(info["features"][c]["shape"][0]) for k, c in COLUMNS.items()}
-    ep_t = _read_table(pq, sorted(root.glob("meta/episodes/chunk-*/file-*.parquet")), "episode")
-    _need(ep_t, EPISODE_COLUMNS, "meta/episodes")
-    data = _read_table(pq, sorted(root.glob("data/chunk-*/file-*.parquet")), "data")
-    _need(data, STEP_COLUMNS, "data")
-    eps = ep_t.to_pydict()
-    cols = {
-        c: data.column(c).to_numpy(zero_copy_only=False) for c in ("episode_index", "frame_index")
-    }
-    order = np.lexsort((cols["frame_index"], cols["episode_index"]))
-    ep_idx = cols["episode_index"][order]
-    starts = np.searchsorted(ep_idx, np.asarray(eps["episode_index"]), side="left")
-    ends = np.searchsorted(ep_idx, np.asarray(eps["episode_index"]), side="right")
-    feats = {k: data.column(c).to_pylist() for k, c in COLUMNS.items()}
-    tasks = eps.get("tasks") or [["task"]] * len(eps["episode_index"])
+    dims = _info_dims(root)
+    meta = _read(root / EPISODES_PATH, EPISODE_COLUMNS).to_pydict()
+    by_episode: dict[int, Path] = {}
+    for path in sorted(root.glob("data/chunk-*/file-*.parquet")):
+        table = _read(path, STEP_COLUMNS)
+        for ei in set(table.column("episode_index").to_pylist()):
+            by_episode[int(ei)] = path
     out = []
-    for i, ei in enumerate(eps["episode_index"]):
-        rows = order[starts[i] : ends[i]]
-        if len(rows) != eps["length"][i]:
-            raise DatasetError(f"episode {ei}: meta says length {eps['length'][i]}, data has "
-                               f"{len(rows)} steps (truncated file?)")
-        arrays = {k: _matrix([feats[k][r] for r in rows], dims[k], COLUMNS[k], ei) for k in COLUMNS}
-        fs = int(eps["first_success_step"][i])
-        uid = eps["uid"][i] if "uid" in eps else f"{root.name}/{ei}"
-        out.append(Episode(uid=str(uid), task=str(tasks[i][0]), success=bool(eps["success"][i]),
-                           first_success_step=fs if fs > 0 else None, visual=arrays["visual"],
-                           language=arrays["language"], proprio=arrays["state"]))
+    for i, ei in enumerate(meta["episode_index"]):
+        if meta["success"][i] is None:
+            continue
+        where = root / _data_path(int(ei))
+        path = by_episode.get(int(ei), where)
+        table = _read(path, STEP_COLUMNS)
+        mask = np.asarray(table.column("episode_index").to_numpy()) == ei
+        table = table.filter(mask).sort_by("frame_index")
+        if table.num_rows != meta["length"][i]:
+            raise DatasetError(f"{path}: episode {ei} has {table.num_rows} steps, meta/episodes "
+                               f"says length {meta['length'][i]} (truncated file?)")
+        arrays = {k: _matrix(table, c, dims[k], path) for k, c in FEATURES.items()}
+        fs = meta["first_success_step"][i]
+        task = str(meta["task_name"][i] or "")
+        extra = meta["extra"][i] if "extra" in meta else None
+        out.append(Episode(uid=_uid(extra, task, int(ei)), task=task, success=bool(meta["success"][i]),
+                           first_success_step=None if fs is None else int(fs) + 1, **arrays))
+    if not out:
+        raise DatasetError(f"{root}: no episode with a known outcome")
     return out
