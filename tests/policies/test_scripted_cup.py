@@ -1,0 +1,231 @@
+"""The scripted cup expert: chunk format and limits, IK round trip, full episodes and
+mid-episode takeover by a fresh expert instance."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+from typing import Any
+
+import numpy as np
+import pytest
+
+from vlaconf.drivers.description import RobotDescription, load_robot
+from vlaconf.drivers.mujoco_arm import MujocoArm
+from vlaconf.drivers.mujoco_gripper import MujocoGripper
+from vlaconf.policies.base import Observation, Policy
+from vlaconf.policies.ik import IKError, PoseIK
+from vlaconf.policies.scripted_cup import ScriptedCupExpert
+from vlaconf.sim.task_config import load_task
+from vlaconf.sim.world import SimWorld
+
+CONTROL_DT = 1 / 15
+EXECUTE = 8  # re-infer every 8 steps, as the runtime does
+MAX_STEPS = 450  # the task's 30 s limit at 15 Hz
+# The working tree's Observation may carry privileged sim state for scripted experts.
+HAS_SIM_STATE = "sim_state" in {f.name for f in dataclasses.fields(Observation)}
+
+
+class Rig:
+    """World, drivers and an expert in a minimal lockstep loop (no runtime)."""
+
+    def __init__(self, robot: RobotDescription) -> None:
+        self.robot = robot
+        self.world = SimWorld(robot.sim_asset(), load_task("cup_on_table"))
+        self.arm = MujocoArm(self.world, robot.limits, dynamics_factor=robot.dynamics_factor)
+        self.gripper = MujocoGripper(self.world, max_width=robot.gripper_max_width,
+                                     max_speed=robot.gripper_max_speed)
+        self.pin_model = robot.build_pinocchio()
+        self.chunks: list[np.ndarray] = []
+        self.phases: list[str] = []
+
+    def expert(self) -> ScriptedCupExpert:
+        return ScriptedCupExpert(self.world, self.pin_model, self.robot.tcp_frame)
+
+    async def observe(self, k: int) -> Observation:
+        s = await self.arm.state()
+        g = await self.gripper.state()
+        extra: dict[str, Any] = {}
+        if HAS_SIM_STATE:
+            extra["sim_state"] = self.world.privileged_state()
+        return Observation(q=s.q, dq=s.dq, gripper_width=g.width, gripper_command=g.command,
+                           instruction="", step=k, timestamp=s.timestamp, **extra)
+
+    async def _run(self, pol: ScriptedCupExpert, k_start: int, steps: int,
+                   stop_phase: str | None) -> int | None:
+        chunk = None
+        k0 = k_start
+        for k in range(k_start, k_start + steps):
+            if chunk is None or k - k0 >= EXECUTE:
+                chunk = pol.infer(await self.observe(k)).actions
+                k0 = k
+                self.chunks.append(chunk)
+                self.phases.append(pol.phase)
+                if stop_phase is not None and pol.phase == stop_phase:
+                    return k
+            row = chunk[k - k0]
+            await self.arm.command(row[:7])
+            await self.gripper.command(float(row[7]))
+            self.world.advance(CONTROL_DT)
+            if stop_phase is None and self.world.status().success:
+                return k
+        return None
+
+    def run(self, pol: ScriptedCupExpert, *, k_start: int = 0, steps: int = MAX_STEPS,
+            stop_phase: str | None = None) -> int | None:
+        """Success step (or the step `stop_phase` was first planned); None if neither."""
+        return asyncio.run(self._run(pol, k_start, steps, stop_phase))
+
+
+@pytest.fixture(scope="module")
+def robot() -> RobotDescription:
+    return load_robot("fr3")
+
+
+@pytest.fixture(scope="module")
+def rig(robot: RobotDescription) -> Rig:
+    return Rig(robot)
+
+
+@pytest.fixture(scope="module")
+def episode(rig: Rig) -> tuple[int | None, list[np.ndarray], list[str], int]:
+    rig.world.reset(0)
+    rig.chunks, rig.phases = [], []
+    trips0 = rig.arm.watchdog_trips
+    done = rig.run(rig.expert())
+    return done, list(rig.chunks), list(rig.phases), rig.arm.watchdog_trips - trips0
+
+
+def test_protocol_and_metadata(rig: Rig) -> None:
+    pol = rig.expert()
+    assert isinstance(pol, Policy)
+    md = pol.metadata
+    assert md.chunk == 16 and md.control_hz == 15.0 and not md.uses_images
+
+
+def test_full_episode_succeeds(episode: tuple[int | None, list[np.ndarray], list[str], int],
+                               rig: Rig) -> None:
+    done, _, phases, trips = episode
+    assert done is not None, f"no success in {MAX_STEPS} steps; phases {phases}"
+    assert done * CONTROL_DT < 20.0  # "about 10 s" scripted
+    assert trips == 0
+    # The expert really went through the pick and place.
+    for phase in ("reach", "descend", "squeeze", "lift", "carry", "lower", "release"):
+        assert phase in phases, phases
+    assert phases.index("descend") < phases.index("lift") < phases.index("carry")
+
+
+def test_chunks_shape_finite_and_inside_limits(
+        episode: tuple[int | None, list[np.ndarray], list[str], int],
+        robot: RobotDescription) -> None:
+    _, chunks, _, _ = episode
+    assert len(chunks) > 10
+    lim = robot.limits
+    for c in chunks:
+        assert c.shape == (16, 8)
+        assert np.all(np.isfinite(c))
+        assert np.all(c[:, :7] >= lim.q_min) and np.all(c[:, :7] <= lim.q_max)
+        assert np.all((c[:, 7] >= 0.0) & (c[:, 7] <= 1.0))
+        # Consecutive rows are 1/15 s apart: within the robot's velocity limits.
+        step = np.abs(np.diff(c[:, :7], axis=0))
+        assert np.all(step <= lim.dq_max * CONTROL_DT), (step / (lim.dq_max * CONTROL_DT)).max()
+
+
+@pytest.mark.xfail(strict=True, reason="CupExpertConfig.speed (0.18 m/s) is documented as "
+                   "inside the joint limits at dynamics 0.4, but its chunks ask joint 2 for "
+                   "up to ~1.35x the scaled limit (reported)")
+def test_chunks_inside_scaled_velocity_limits(
+        episode: tuple[int | None, list[np.ndarray], list[str], int],
+        robot: RobotDescription) -> None:
+    _, chunks, _, _ = episode
+    per_step = robot.limits.scaled(robot.dynamics_factor).dq_max * CONTROL_DT
+    worst = max(float((np.abs(np.diff(c[:, :7], axis=0)) / per_step).max()) for c in chunks)
+    assert worst <= 1.0, worst
+
+
+@pytest.fixture(scope="module")
+def ik(robot: RobotDescription) -> PoseIK:
+    return PoseIK(robot.build_pinocchio(), robot.tcp_frame, rest=robot.home)
+
+
+def test_ik_round_trip(ik: PoseIK, robot: RobotDescription) -> None:
+    rng = np.random.default_rng(0)
+    # Configurations around the working posture (60 damped iterations from a 0.1 rad warm
+    # start; near singular corners of the joint box they need more).
+    lo, hi = robot.limits.q_min + 0.1, robot.limits.q_max - 0.1
+    for _ in range(30):
+        q_true = np.clip(robot.home + rng.uniform(-0.6, 0.6, 7), lo, hi)
+        pos, rot = ik.fk(q_true)
+        q0 = np.clip(q_true + rng.uniform(-0.1, 0.1, 7), lo, hi)
+        q = ik.solve(q0, pos, rot)
+        p2, r2 = ik.fk(q)
+        assert np.max(np.abs(p2 - pos)) < 1e-4
+        assert np.max(np.abs(r2 - rot)) < 1e-3
+        assert np.all(q >= robot.limits.q_min) and np.all(q <= robot.limits.q_max)
+
+
+def test_ik_round_trip_workspace_poses(ik: PoseIK, robot: RobotDescription) -> None:
+    """Hand-down poses over the table, from home, as the expert asks for them."""
+    _, down = ik.fk(robot.home)
+    for pos in ([0.5, 0.2, 0.05], [0.4, 0.05, 0.2], [0.62, 0.3, 0.1], [0.5, -0.25, 0.05]):
+        q = ik.solve(robot.home, np.array(pos), down)
+        p2, r2 = ik.fk(q)
+        np.testing.assert_allclose(p2, pos, atol=1e-4)
+        np.testing.assert_allclose(r2, down, atol=1e-3)
+
+
+def test_ik_unreachable_raises(ik: PoseIK, robot: RobotDescription) -> None:
+    _, down = ik.fk(robot.home)
+    with pytest.raises(IKError):
+        ik.solve(robot.home, np.array([2.0, 0.0, 0.5]), down)
+
+
+def test_ik_fk_matches_simulator_tcp(rig: Rig, ik: PoseIK) -> None:
+    rig.world.reset(0)
+    q = np.asarray(asyncio.run(rig.arm.state()).q)
+    pos, rot = rig.world.tcp_pose()
+    p2, r2 = ik.fk(q)
+    np.testing.assert_allclose(p2, pos, atol=1e-6)
+    np.testing.assert_allclose(r2, rot, atol=1e-6)
+
+
+@pytest.mark.parametrize("handoff", ["descend", "squeeze", "lift", "carry", "lower"])
+def test_fresh_expert_takes_over_mid_episode(rig: Rig, handoff: str) -> None:
+    rig.world.reset(1)
+    rig.chunks, rig.phases = [], []
+    k = rig.run(rig.expert(), stop_phase=handoff)
+    assert k is not None, f"first expert never reached {handoff!r}: {rig.phases}"
+    if handoff in ("lift", "carry", "lower"):
+        status = rig.world.status()
+        assert not status.released  # the cup is in the closed hand
+    # A new instance, knowing nothing of the episode so far, continues from the state.
+    rig.phases = []
+    done = rig.run(rig.expert(), k_start=k, steps=MAX_STEPS - k)
+    assert done is not None, f"takeover at {handoff!r} did not succeed: {rig.phases}"
+    assert rig.world.status().success
+
+
+def test_takeover_with_cup_held_above_table(rig: Rig, robot: RobotDescription) -> None:
+    """Run until the cup is carried, then hand off after a pause (the first expert stops
+    commanding, the watchdog holds the arm with the cup in the closed hand)."""
+    rig.world.reset(2)
+    k = rig.run(rig.expert(), stop_phase="carry")
+    assert k is not None
+    trips0 = rig.arm.watchdog_trips
+    rig.world.advance(1.0)  # no commands: the arm holds, the gripper keeps squeezing
+    assert rig.arm.watchdog_trips == trips0 + 1
+    status = rig.world.status()
+    assert status.cup_pos[2] > task_height(rig) / 2 + 0.02 and not status.released
+    done = rig.run(rig.expert(), k_start=k + 15, steps=MAX_STEPS)
+    assert done is not None and rig.world.status().success
+
+
+def task_height(rig: Rig) -> float:
+    return rig.world.task_config.cup.height
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(3, 13))
+def test_expert_succeeds_across_seeds(rig: Rig, seed: int) -> None:
+    rig.world.reset(seed)
+    assert rig.run(rig.expert()) is not None
