@@ -78,10 +78,7 @@ def validate(model: type[M], data: dict[str, Any], path: Path | str) -> M:
     except ValidationError as exc:
         err = exc.errors()[0]
         key = _dotted(tuple(err["loc"]))
-        if err["type"] == "extra_forbidden":
-            msg = "unknown key"
-        else:
-            msg = f"{err['msg']} (got {err.get('input')!r})"
+        msg = "unknown key" if err["type"] == "extra_forbidden" else f"{err['msg']} (got {err.get('input')!r})"
         more = len(exc.errors()) - 1
         if more:
             msg += f" [and {more} more error{'s' if more > 1 else ''}]"

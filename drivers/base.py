@@ -13,6 +13,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
+
 from vlaconf.drivers.description import JointLimits
 
 FloatArray = npt.NDArray[np.float64]

@@ -17,6 +17,7 @@ from typing import Annotated, Any
 import numpy as np
 import numpy.typing as npt
 from pydantic import Field, model_validator
+
 from vlaconf.configs.loader import ConfigError, StrictModel, builtin_path, load_model
 from vlaconf.sim.assets import ArmAsset
 

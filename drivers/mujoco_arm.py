@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
 from vlaconf.drivers.base import ArmState, FloatArray, InvalidCommandError
 from vlaconf.drivers.description import JointLimits
 from vlaconf.sim.world import SimWorld

@@ -13,12 +13,14 @@ Two cadences, as the world's clock has two modes:
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import time
 
 import mujoco
 import numpy as np
+
 from vlaconf.drivers.base import DriverError, Frame, StaleFrameError
 from vlaconf.sim.world import SimWorld
 
@@ -156,10 +158,8 @@ class MujocoCamera:
 
 def _lower_priority() -> None:
     """Nice this thread (Linux: per thread); EGL's worker threads made from it inherit it."""
-    try:
+    with contextlib.suppress(AttributeError, OSError):
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
-    except (AttributeError, OSError):
-        pass
 
 
 def to_z16(depth_m: np.ndarray) -> np.ndarray:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from vlaconf.drivers.base import GripperState, InvalidCommandError
 from vlaconf.sim.scene import GRIPPER_CLOSED_TARGET
 from vlaconf.sim.world import SimWorld

@@ -14,6 +14,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
+
 from vlaconf.confidence.tap import FeatureTap
 
 ACTION_DIM = 8  # 7 joint targets + gripper closure
@@ -37,6 +38,10 @@ class Observation:
     timestamp: float
     images: dict[str, npt.NDArray[np.uint8]] = field(default_factory=dict)
     depth: dict[str, npt.NDArray[np.uint16]] = field(default_factory=dict)
+    # Privileged simulator state taken with the observation (sim only; empty on hardware).
+    # Scripted experts read it here, never from the live world: inference runs off the loop
+    # while physics advances, so a live read would be torn and nondeterministic.
+    sim_state: dict[str, npt.NDArray[np.float64]] = field(default_factory=dict)
 
     @property
     def state(self) -> npt.NDArray[np.float32]:

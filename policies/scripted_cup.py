@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from vlaconf.policies.base import Observation, PolicyMetadata, PolicyOutput
 from vlaconf.policies.ik import FloatArray, PoseIK
 from vlaconf.sim.world import SimWorld
@@ -50,6 +51,8 @@ class ScriptedCupExpert:
         self._cup_h = task.cup.height
         self._goal_xy = np.asarray(task.region.center, dtype=np.float64)
         self._closed_since: float | None = None
+        self._last_plan: tuple[int, FloatArray] | None = None
+        self._hold_at = np.zeros(3)
         self.phase = "reach"
 
     @property
@@ -60,13 +63,35 @@ class ScriptedCupExpert:
 
     def reset(self, *, instruction: str, seed: int) -> None:
         self._closed_since = None
+        self._last_plan = None
         self.phase = "reach"
 
     def infer(self, obs: Observation) -> PolicyOutput:
         tcp, _ = self._ik.fk(obs.q)
-        cup, _ = self._world.task.cup_pose(self._world.data)
+        q_start = self._commanded_at(obs.step, obs.q)
+        if "cup_pos" not in obs.sim_state:
+            raise ValueError("scripted_cup needs Observation.sim_state['cup_pos'] (sim only)")
+        cup = obs.sim_state["cup_pos"]
+        self._hold_at, _ = self._ik.fk(q_start)  # "stay" means stay where we are commanded
         waypoint, closure = self._decide(obs, tcp, cup)
-        return PolicyOutput(actions=self._plan(obs.q, tcp, waypoint, closure))
+        rows = self._plan(q_start, waypoint, closure)
+        self._last_plan = (obs.step, rows)
+        return PolicyOutput(actions=rows)
+
+    def _commanded_at(self, step: int, measured: FloatArray) -> FloatArray:
+        """Where the previous chunk commands the arm at `step`; the measured q without one.
+
+        Planning from the commanded (not the lagging measured) state, with the IK warm
+        started there, makes consecutive chunks continue each other: no jump at a chunk
+        boundary, and the same elbow posture (the 7th joint's null space) across chunks.
+        """
+        if self._last_plan is not None:
+            origin, rows = self._last_plan
+            i = step - origin
+            if 0 <= i < len(rows) and np.max(np.abs(rows[i, :7] - measured)) < 0.2:
+                start: FloatArray = rows[i, :7].copy()
+                return start
+        return measured
 
     # --- phase logic ----------------------------------------------------------------
 
@@ -92,12 +117,12 @@ class ScriptedCupExpert:
         if at_goal and resting and np.linalg.norm(tcp[:2] - cup_xy) < 0.03:
             if obs.gripper_command > 0.0:
                 self.phase = "release"
-                return tcp.copy(), 0.0
+                return self._hold_at.copy(), 0.0
             self.phase = "retreat"
             return np.array([tcp[0], tcp[1], c.carry_height + 0.05]), 0.0
         if obs.gripper_command > 0.5 and obs.gripper_width > 2 * self._cup_r + 0.004:
             self.phase = "close"  # still closing on the cup
-            return tcp.copy(), 1.0
+            return self._hold_at.copy(), 1.0
         return self._approach(tcp, cup_xy, grasp_z)
 
     def _approach(self, tcp: FloatArray, cup_xy: FloatArray, grasp_z: float) -> tuple[FloatArray, float]:
@@ -121,7 +146,7 @@ class ScriptedCupExpert:
         c = self.config
         if self._closed_since is None or obs.timestamp - self._closed_since < c.close_time:
             self.phase = "squeeze"
-            return tcp.copy(), 1.0
+            return self._hold_at.copy(), 1.0
         offset = tcp[:2] - cup[:2]  # keep the cup, not the TCP, over the goal
         goal = self._goal_xy + offset
         if np.linalg.norm(cup[:2] - self._goal_xy) > c.place_tol:
@@ -134,19 +159,21 @@ class ScriptedCupExpert:
             self.phase = "lower"
             return np.array([goal[0], goal[1], grasp_z + 0.002]), 1.0
         self.phase = "release"
-        return tcp.copy(), 0.0
+        return self._hold_at.copy(), 0.0
 
     # --- motion -----------------------------------------------------------------------
 
-    def _plan(self, q: FloatArray, tcp: FloatArray, waypoint: FloatArray, closure: float) -> FloatArray:
+    def _plan(self, q: FloatArray, waypoint: FloatArray, closure: float) -> FloatArray:
+        """Row i: the TCP i steps along the line from the start towards `waypoint` (row 0 = start)."""
         c = self.config
+        tcp, _ = self._ik.fk(q)
         step = c.speed / c.control_hz
         delta = waypoint - tcp
         dist = float(np.linalg.norm(delta))
         rows = np.empty((c.chunk, 8))
         q_prev = q
         for i in range(c.chunk):
-            frac = 1.0 if dist < 1e-9 else min(1.0, (i + 1) * step / dist)
+            frac = 1.0 if dist < 1e-9 else min(1.0, i * step / dist)
             q_prev = self._ik.solve(q_prev, tcp + frac * delta, self._down)
             rows[i, :7] = q_prev
             rows[i, 7] = closure

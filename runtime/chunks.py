@@ -52,7 +52,7 @@ class ChunkSchedule:
         """Steps ahead of exhaustion to request: worst recent latency plus one step of margin."""
         if not self._latencies:
             return 1
-        return math.ceil(max(self._latencies) / self.period) + 1
+        return math.ceil(max(self._latencies) / self.period - 1e-9) + 1
 
     def should_request(self, step: int, pending: bool) -> bool:
         if pending:

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from rich.console import Console
+
 from vlaconf.configs.loader import ConfigError
 from vlaconf.drivers.description import load_robot
 from vlaconf.runtime.config import load_loop_config
@@ -88,7 +89,11 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
     if args.record is not None:
         from vlaconf.runtime.recorder import EpisodeRecorder
 
-        sinks.append(EpisodeRecorder.for_sim(args.record, stack, loop_cfg, robot.name))
+        cams = {c.name: (task.cameras.scene.height, task.cameras.scene.width)
+                if c.name == "scene" else (task.cameras.wrist.height, task.cameras.wrist.width)
+                for c in stack.cameras}
+        sinks.append(EpisodeRecorder.open(args.record, cameras=cams, loop=loop_cfg,
+                                          robot=robot.name))
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
                        clock=stack.clock, env=stack.env, config=loop_cfg, sinks=sinks,
                        record_images=args.record is not None)
@@ -115,15 +120,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR,
                         format="%(levelname)s %(name)s: %(message)s")
     if args.episodes < 1:
-        console.print("[red]error:[/] --episodes must be at least 1", style=None)
+        print("error: --episodes must be at least 1", file=sys.stderr)
         return 2
     try:
         results = asyncio.run(run(args, console))
     except ConfigError as exc:
-        Console(stderr=True, highlight=False).print(f"[red]config error:[/] {exc}")
+        print(f"config error: {exc}", file=sys.stderr)  # plain: one greppable line
         return 2
     except KeyboardInterrupt:
-        Console(stderr=True).print("interrupted; the arm was brought to rest")
+        print("interrupted; the arm was brought to rest", file=sys.stderr)
         return 1
     summary = summarize(results)
     console.print(

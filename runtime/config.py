@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Annotated
 
 from pydantic import Field, model_validator
+
 from vlaconf.configs.loader import StrictModel, builtin_path, load_model
 
 
@@ -17,8 +18,9 @@ class LoopConfig(StrictModel):
     # Lockstep only: the chunk requested at step t is installed at step t + this, whatever the
     # wall-clock latency, so lockstep runs are deterministic.
     lockstep_inference_steps: Annotated[int, Field(ge=0, le=64)] = 2
-    # Oldest camera frame the policy may see [s]: two frames at 30 fps.
-    max_frame_age_s: Annotated[float, Field(gt=0, le=2.0)] = 0.07
+    # Oldest camera frame the policy may see [s]. 0.2 s = one period of the 10 fps sim camera
+    # plus its render time; on hardware (L515 at 30 fps) 0.07 s, two frames.
+    max_frame_age_s: Annotated[float, Field(gt=0, le=2.0)] = 0.2
     # Consecutive stale-frame or starved time after which the episode is aborted [s].
     abort_after_s: Annotated[float, Field(gt=0, le=60)] = 2.0
     # The arm driver holds when no target arrives for this long [s] (3 cycles at 15 Hz).

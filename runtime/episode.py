@@ -7,6 +7,7 @@ from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
+
 from vlaconf.policies.base import Observation, PolicyOutput
 from vlaconf.runtime.timing import CycleStats
 
@@ -77,6 +78,10 @@ class Environment(Protocol):
     async def reset(self, seed: int) -> None: ...
 
     def success(self) -> bool | None: ...
+
+    def privileged(self) -> dict[str, FloatArray]:
+        """Simulator state for scripted experts (empty on hardware)."""
+        ...
 
 
 class LoopHook(Protocol):

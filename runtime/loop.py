@@ -24,6 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
 from vlaconf.drivers.base import Arm, Camera, Gripper, InvalidCommandError, StaleFrameError
 from vlaconf.policies.base import Observation, Policy, PolicyOutput
 from vlaconf.runtime.chunks import ChunkSchedule
@@ -88,6 +89,7 @@ class ControlLoop:
         try:
             self.clock.start()
             await self._start_guard(spec.start_pose)
+            await self._await_sensors()
             await self._control(spec, result)
         except EpisodeAbort as exc:
             result.reason = f"aborted: {exc}"
@@ -131,6 +133,19 @@ class ControlLoop:
             await self.clock.tick()
         raise EpisodeAbort(f"start pose not reached within {cfg.start_timeout_s} s (error {err:.3f} rad)")
 
+    async def _await_sensors(self) -> None:
+        """Hold until every camera the loop reads has a fresh frame (a reset clears them)."""
+        if not self._read_cameras:
+            return
+        for _ in range(max(1, round(self.config.abort_after_s / self.clock.period))):
+            try:
+                for cam in self.cameras:
+                    await cam.latest(self.config.max_frame_age_s)
+                return
+            except StaleFrameError:
+                await self.clock.tick()
+        raise EpisodeAbort("no fresh camera frame before the episode could start")
+
     async def _control(self, spec: EpisodeSpec, result: EpisodeResult) -> None:
         cfg = self.config
         sched = ChunkSchedule(period=self.clock.period, execute=cfg.execute_steps)
@@ -162,6 +177,12 @@ class ControlLoop:
             result.steps = step
             result.sim_duration_s = obs.timestamp - t_start
             if result.reason in ("success", "time_limit"):
+                # The judged observation is recorded too; the arm holds from here.
+                await self._hold(stats)
+                self._emit(StepRecord(step=step, t=obs.timestamp - t_start, obs=obs,
+                                      action=np.full(8, np.nan), command=HOLD, starved=False,
+                                      cycle_ms=(time.perf_counter() - t0) * 1e3,
+                                      success=bool(success)))
                 return
             self._pending, waited = await self._schedule(sched, self._pending, obs, step, stats)
             row = sched.row(step)
@@ -184,9 +205,12 @@ class ControlLoop:
                                 action=np.full(8, np.nan) if row is None else row.copy(),
                                 command=sent, starved=starved, cycle_ms=cycle_ms,
                                 success=bool(success))
-            for sink in self.sinks:
-                sink.step(record)
+            self._emit(record)
             await self.clock.tick()
+        # Only reached when the last cycles had no usable observation.
+        success = self.env.success()
+        result.success = None if success is None else bool(success)
+        result.reason = "success" if success else "time_limit"
 
     # --- pieces of a cycle --------------------------------------------------------
 
@@ -201,13 +225,14 @@ class ControlLoop:
                     depth[cam.name] = frame.depth
         return Observation(q=arm.q, dq=arm.dq, gripper_width=grip.width,
                            gripper_command=grip.command, instruction=spec.instruction, step=step,
-                           timestamp=arm.timestamp, images=images, depth=depth)
+                           timestamp=arm.timestamp, images=images, depth=depth,
+                           sim_state=self.env.privileged())
 
     async def _schedule(self, sched: ChunkSchedule, pending: _Pending | None, obs: Observation,
                         step: int, stats: CycleStats) -> tuple[_Pending | None, float]:
         """Install an arrived chunk, request the next; returns (pending, seconds spent waiting)."""
         waited = 0.0
-        first = sched.chunk is None and step == 0
+        first = sched.chunk is None  # nothing to execute yet: the arm holds, wait for it
         if pending is not None:
             due_step = pending.obs.step + self.config.lockstep_inference_steps
             must_wait = first or (not self.clock.realtime and step >= due_step)
@@ -221,7 +246,7 @@ class ControlLoop:
         if sched.should_request(step, pending is not None):
             fut = self._executor.submit(_timed_infer, self.policy, obs)
             pending = _Pending(future=fut, obs=obs)
-            if sched.chunk is None and step == 0:
+            if sched.chunk is None:
                 # Prime: the arm is at rest at the start pose; wait for the first chunk.
                 return await self._schedule(sched, pending, obs, step, stats)
         return pending, waited
@@ -234,10 +259,17 @@ class ControlLoop:
         except Exception as exc:  # a policy failure ends the episode; the arm holds
             raise EpisodeAbort(f"policy failed: {type(exc).__name__}: {exc}") from exc
         stats.inference_ms.append(latency * 1e3)
-        sched.record_latency(latency)
+        # Lockstep delivers after a fixed number of steps; scheduling on the measured wall-clock
+        # latency there would make the request step, and so the episode, nondeterministic.
+        steps = self.config.lockstep_inference_steps
+        sched.record_latency(latency if self.clock.realtime else steps * self.clock.period)
         if sched.install(output.actions, pending.obs.step, step):
             for hook in self.hooks:
                 hook.on_chunk(output, pending.obs)
+
+    def _emit(self, record: StepRecord) -> None:
+        for sink in self.sinks:
+            sink.step(record)
 
     async def _hold(self, stats: CycleStats) -> None:
         stats.holds += 1

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from vlaconf.drivers.base import Camera
 from vlaconf.drivers.description import RobotDescription
 from vlaconf.drivers.mujoco_arm import MujocoArm
@@ -42,6 +44,9 @@ class SimEnvironment:
 
     def success(self) -> bool | None:
         return self.world.status().success
+
+    def privileged(self) -> dict[str, np.ndarray]:
+        return self.world.privileged_state()
 
     def close(self) -> None:
         if self.runner is not None:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+
 from vlaconf.sim.scene import SceneHandles, tilt_deg
 from vlaconf.sim.task_config import CupOnTableConfig
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+
 from vlaconf.sim.assets import ArmAsset
 from vlaconf.sim.task_config import CamerasConfig, TaskConfig
 

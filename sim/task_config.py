@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
+
 from vlaconf.configs.loader import StrictModel, builtin_path, load_model
 
 Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+
 from vlaconf.sim.assets import ArmAsset
 from vlaconf.sim.cup_on_table import CupOnTable, CupStatus
 from vlaconf.sim.scene import build_scene
@@ -116,6 +117,12 @@ class SimWorld:
     def snapshot(self) -> Snapshot:
         with self.lock:
             return Snapshot(self.time, self.data.qpos.copy(), self.data.qvel.copy())
+
+    def privileged_state(self) -> dict[str, np.ndarray]:
+        """Task object poses for scripted experts: `cup_pos` (3,) [m], `cup_rot` (9,) row-major."""
+        with self.lock:
+            pos, rot = self.task.cup_pose(self.data)
+        return {"cup_pos": pos, "cup_rot": rot.reshape(9)}
 
     def status(self) -> CupStatus:
         with self.lock:

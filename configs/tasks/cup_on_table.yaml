@@ -28,6 +28,8 @@ cup:
     - [0.90, 0.90, 0.92, 1.0]
 cameras:
   # Where a lab puts the L515: on a tripod across the table, looking back at the robot.
+  # The real L515 streams 30 fps; CPU rendering costs about 40 ms per RGB-D frame here
+  # (llvmpipe), so the sim camera runs at 10 fps to leave the cores to physics and the loop.
   scene:
     pos: [1.35, 0.0, 0.65]
     lookat: [0.45, 0.0, 0.05]
@@ -35,7 +37,7 @@ cameras:
     width: 320
     height: 180
     depth: true
-    fps: 30.0
+    fps: 10.0
   wrist:
     enabled: false
 success:

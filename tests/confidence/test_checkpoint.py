@@ -30,7 +30,7 @@ def _ckpt() -> Checkpoint:
 def _rewrite(src, dst, edit) -> None:
     with safe_open(str(src), framework="pt") as f:
         header = json.loads(f.metadata()["vlaconf"])
-        tensors = {k: f.get_tensor(k) for k in f}
+        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is not iterable)
     edit(header, tensors)
     save_file(tensors, str(dst), metadata={"vlaconf": json.dumps(header)})
 

@@ -163,8 +163,6 @@ def test_to_z16() -> None:
     assert MIN_RANGE == 0.25
 
 
-@pytest.mark.xfail(strict=True, reason="drivers/mujoco_camera.py imports mujoco before "
-                   "vlaconf.sim sets MUJOCO_GL=egl (source bug, reported)")
 def test_camera_module_imported_first_can_render() -> None:
     """A user importing the camera driver first (MUJOCO_GL unset) must still render."""
     import os

@@ -1,0 +1,70 @@
+"""`EpisodeRecorder`: the loop's `StepSink` that writes every cycle with `DatasetWriter`.
+
+One dataset row per control step (observation state, the action that was due,
+the command source, cycle timing, starvation), one video frame per step and
+camera, and per-episode task, instruction, seed, success and first-success step.
+The format is documented in docs/dataset.md.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlaconf.runtime.config import LoopConfig
+from vlaconf.runtime.dataset_schema import StepSchema, VideoKey, base_schema
+from vlaconf.runtime.dataset_writer import DatasetWriter
+from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
+
+
+def video_key(camera: str) -> str:
+    return f"observation.images.{camera}"
+
+
+class EpisodeRecorder:
+    def __init__(self, writer: DatasetWriter, cameras: tuple[str, ...]):
+        self.writer = writer
+        self._cameras = cameras
+
+    @classmethod
+    def open(cls, root: Path, *, cameras: dict[str, tuple[int, int]], loop: LoopConfig,
+             robot: str, schema: StepSchema | None = None) -> EpisodeRecorder:
+        """cameras: name -> (height, width) [px] of the frames the loop reads."""
+        keys = [VideoKey(name=video_key(n), height=h, width=w) for n, (h, w) in cameras.items()]
+        writer = DatasetWriter(root, schema=schema or base_schema(), fps=round(loop.control_hz),
+                               robot_type=robot, video_keys=keys)
+        return cls(writer, tuple(cameras))
+
+    def start_episode(self, spec: EpisodeSpec) -> None:
+        self.writer.start_episode(task=spec.task, instruction=spec.instruction, seed=spec.seed,
+                                  extra={"start_pose": spec.start_pose.tolist(),
+                                         "time_limit_s": spec.time_limit_s})
+
+    def step(self, record: StepRecord) -> None:
+        obs, cmd = record.obs, record.command
+        if cmd.q is not None:
+            action = np.concatenate([cmd.q, [np.nan if cmd.gripper is None else cmd.gripper]])
+        else:
+            action = record.action  # NaN row: nothing new was sent, the arm held
+        row: dict[str, Any] = {
+            "observation.state": obs.state,
+            "action": action.astype(np.float32),
+            "elapsed_s": record.t,
+            "command_source": cmd.source,
+            "cycle_time_ms": record.cycle_ms,
+            "starved": record.starved,
+            "intervention": cmd.source == "teleop",
+        }
+        frames = {video_key(c): obs.images[c] for c in self._cameras if c in obs.images}
+        self.writer.add_step(row, frames if len(frames) == len(self._cameras) else None)
+
+    def end_episode(self, result: EpisodeResult) -> None:
+        self.writer.end_episode(success=result.success,
+                                first_success_step=result.first_success_step,
+                                extra={"reason": result.reason, "steps": result.steps,
+                                       "watchdog_trips": result.watchdog_trips})
+
+    def close(self) -> None:
+        self.writer.close()
