@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+
 from vlaconf.runtime.dataset_reader import DatasetReader
 from vlaconf.runtime.dataset_writer import DatasetWriter, recover
 

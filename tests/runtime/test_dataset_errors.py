@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+
 from vlaconf.runtime.dataset_reader import DatasetFormatError, DatasetReader
 from vlaconf.runtime.dataset_schema import CONFIDENCE, Column, StepSchema, base_schema
 from vlaconf.runtime.dataset_writer import DatasetWriter

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+
 from vlaconf.runtime.dataset_reader import DatasetReader
 from vlaconf.runtime.dataset_schema import (
     CONFIDENCE,

@@ -9,6 +9,7 @@ import av
 import numpy as np
 import pytest
 from numpy.typing import NDArray
+
 from vlaconf.runtime.dataset_reader import DatasetFormatError, DatasetReader
 from vlaconf.runtime.dataset_schema import VideoKey, base_schema
 from vlaconf.runtime.dataset_writer import DatasetWriter
