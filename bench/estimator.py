@@ -37,13 +37,15 @@ def main() -> None:
     p.add_argument("--language-tokens", type=int, default=16)
     p.add_argument("--dim", type=int, default=256, help="token width (the built-in VLA's d)")
     p.add_argument("--proprio", type=int, default=8)
+    p.add_argument("--mix-hidden", type=int, default=0, help="override HeadConfig.mix_hidden")
     a = p.parse_args()
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[-1]})
     torch.set_num_threads(1)
     threadpool_limits(1)
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    cfg = HeadConfig(visual_dim=a.dim, language_dim=a.dim, proprio_dim=a.proprio)
+    widths = {"mix_hidden": a.mix_hidden} if a.mix_hidden else {}
+    cfg = HeadConfig(visual_dim=a.dim, language_dim=a.dim, proprio_dim=a.proprio, **widths)
     net = VLAConfNet(cfg).eval()
     n = 512
     vis, lang = torch.randn(n, a.dim), torch.randn(n, a.dim)

@@ -44,6 +44,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--failure-rate", type=float, default=0.3, help="fraction of failures")
     s.add_argument("--stall-share", type=float, default=0.5,
                    help="share of failures that stall (phase-dependent) instead of drifting")
+    s.add_argument("--start-share", type=float, default=0.0,
+                   help="share of failures that start off support (visible pre-execution)")
     s.add_argument("--variant-spread", type=float, default=0.1,
                    help="per-episode spread: support density (smaller = denser)")
     s.add_argument("--noise", type=float, default=0.03, help="per-step feature noise")
@@ -84,6 +86,7 @@ def _synth(a: argparse.Namespace) -> int:
     weights = None if a.task_weights is None else tuple(float(w) for w in a.task_weights.split(","))
     cfg = SynthConfig(episodes=a.episodes, tasks=a.tasks, task_weights=weights,
                       failure_rate=0.0 if a.demos else a.failure_rate, stall_share=a.stall_share,
+                      start_share=a.start_share,
                       variant_spread=a.variant_spread, noise=a.noise, visual_dim=a.visual_dim,
                       language_dim=a.language_dim, seed=a.seed)
     episodes, kinds = generate(cfg)

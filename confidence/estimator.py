@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import numpy.typing as npt
@@ -54,10 +55,11 @@ def pool(states: F32 | None, mask: npt.NDArray[np.bool_] | None, dim: int, name:
         )
     if states.ndim == 1:
         return np.asarray(states, dtype=np.float32)
+    states = np.asarray(states, dtype=np.float32)
     if mask is None:
-        return np.asarray(states.sum(axis=0) * (1.0 / states.shape[0]), dtype=np.float32)
-    w = mask.astype(np.float32)
-    return np.asarray((w @ states) * (1.0 / w.sum()), dtype=np.float32)
+        return cast(F32, states.sum(axis=0) * np.float32(1.0 / states.shape[0]))
+    # a matvec with the 0/1 mask is ~3x cheaper than a masked mean in numpy
+    return cast(F32, (mask.astype(np.float32) @ states) * np.float32(1.0 / np.count_nonzero(mask)))
 
 
 class Estimator:

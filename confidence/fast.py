@@ -94,9 +94,11 @@ class FastScorer:
     """s_k for one observation of pooled features, in numpy float32.
 
     All branch activations are flat (nb * width,) vectors and every per-branch
-    Linear is one block-diagonal matvec: numpy's per-call overhead (~1 us), not
-    arithmetic, dominates at these sizes. Not thread-safe (no shared buffers, but
-    one instance per control loop is the intended use).
+    Linear is one block-diagonal matvec; biases ride along as a last weight column
+    against a constant 1 kept at the end of preallocated activation buffers.
+    numpy's per-call overhead (~0.5-1 us), not arithmetic, dominates at these
+    sizes, so the step costs about 45 numpy calls. Not thread-safe (the buffers):
+    one instance per control loop.
     """
 
     def __init__(self, net: VLAConfNet) -> None:
@@ -110,62 +112,67 @@ class FastScorer:
             prior["c2_w"] = prior["c2_w"] / sd[:, None]
             prior["c2_b"] = (prior["c2_b"] - mu) / sd
             brs.append(prior)
-        self.nb = len(brs)
-        self._vl = cfg.visual_dim + cfg.language_dim
-        self._avg = np.full((cfg.proj_dim, 1), 1.0 / cfg.proj_dim, dtype=np.float32)
+        self.nb = nb = len(brs)
+        self._vl = vl = cfg.visual_dim + cfg.language_dim
+        pd = cfg.proj_dim
+        self._avg = np.full((pd, 1), 1.0 / pd, dtype=np.float32)
+        self._centre = _f32(np.eye(pd) - 1.0 / pd)
 
-        def cat(key: str) -> F32:
-            return _f32(np.concatenate([b[key] for b in brs]))
+        def cat(key: str) -> npt.NDArray[np.float64]:
+            return np.concatenate([b[key] for b in brs])
 
-        def diag(key: str) -> F32:
-            return _f32(_block_diag([b[key] for b in brs]))
+        def aug(w: npt.NDArray[np.float64], bias: npt.NDArray[np.float64]) -> F32:
+            return _f32(np.concatenate([w, bias[:, None]], axis=1))
 
-        self.s1_w, self.s1_b = cat("s1_w"), cat("s1_b")
-        self.s2_w, self.s2_b = diag("s2_w"), cat("s2_b")
-        # m1 = [W_vl | blockdiag(W_mx)] @ [vl; s2]: the pooled input is shared.
-        self.m1_w = _f32(
-            np.concatenate(
-                [np.concatenate([b["vl_w"] for b in brs]), _block_diag([b["mx_w"] for b in brs])],
-                axis=1,
-            )
-        )
-        self.m1_b = cat("vl_b")
+        self.s1_w, self.s1_b = _f32(cat("s1_w")), _f32(cat("s1_b"))
+        self.s2_w = aug(_block_diag([b["s2_w"] for b in brs]), cat("s2_b"))
+        # m1 = [W_vl | blockdiag(W_mx) | b] @ [vl; s2; 1]: the pooled input is shared.
+        w_vl = cat("vl_w")
+        self.m1_w = aug(np.concatenate([w_vl, _block_diag([b["mx_w"] for b in brs])], axis=1),
+                        cat("vl_b"))
         centred = [_centre(b["pm_w"], b["pm_b"]) for b in brs]
-        self.pm_w = _f32(_block_diag([w for w, _ in centred]))
-        self.pm_b = _f32(np.concatenate([b for _, b in centred]))
-        self.ln_w, self.ln_b = cat("ln_w"), cat("ln_b")
-        self.c1_w, self.c1_b = diag("c1_w"), cat("c1_b")
-        # The branches' coin outputs are summed: [W_head | W_prior] @ [c1_h; c1_p].
-        self.c2_w = _f32(np.concatenate([b["c2_w"] for b in brs], axis=1))
-        self.c2_b = _f32(sum((b["c2_b"] for b in brs), np.zeros(cfg.coin_dim)))
+        self.pm_w = aug(_block_diag([w for w, _ in centred]), np.concatenate([c for _, c in centred]))
+        self.ln_w, self.ln_b = _f32(cat("ln_w")), _f32(cat("ln_b"))
+        self.c1_w = aug(_block_diag([b["c1_w"] for b in brs]), cat("c1_b"))
+        # The branches' coin outputs are summed: [W_head | W_prior | b] @ [c1_h; c1_p; 1].
+        c2_b = sum((b["c2_b"] for b in brs), np.zeros(cfg.coin_dim))
+        self.c2_w = aug(np.concatenate([b["c2_w"] for b in brs], axis=1), c2_b)
+        # activation buffers, each with a constant 1 at the end
+        self._h1 = np.ones(nb * cfg.state_hidden + 1, np.float32)
+        self._m_in = np.ones(vl + nb * cfg.state_hidden + 1, np.float32)
+        self._m1 = np.ones(nb * cfg.mix_hidden + 1, np.float32)
+        self._c_in = np.ones(nb * pd + 1, np.float32)
+        self._c1 = np.ones(nb * cfg.head_hidden + 1, np.float32)
         if cfg.use_step:
-            # (K, nb * proj_dim) tables indexed by k_hat.
-            self.t_g, self.t_b = cat_t(brs, "t_g"), cat_t(brs, "t_b")
-            self.t_ew, self.t_eb, self.t_c = (
-                cat_t(brs, "t_ew"),
-                cat_t(brs, "t_eb"),
-                cat_t(brs, "t_c"),
-            )
+            # (K, nb * proj_dim) tables indexed by k_hat; beta is stored centred, since
+            # the post-affine LN subtracts the mean of (1 + gamma) * h + beta.
+            self.t_g = cat_t(brs, "t_g")
+            t_b = np.concatenate([b["t_b"] for b in brs], axis=1).reshape(-1, nb, pd)
+            self.t_bc = _f32((t_b - t_b.mean(axis=2, keepdims=True)).reshape(-1, nb * pd))
+            self.t_ew, self.t_eb, self.t_c = cat_t(brs, "t_ew"), cat_t(brs, "t_eb"), cat_t(brs, "t_c")
 
     def _ln(self, hc: F32) -> F32:
         """Normalise already-centred (nb * n,) segments to unit variance."""
         h2 = hc.reshape(self.nb, -1)
-        inv = 1.0 / np.sqrt((h2 * h2) @ self._avg + _LN_EPS)
-        return cast(F32, (h2 * inv).reshape(-1))
+        return cast(F32, (h2 * ((h2 * h2) @ self._avg + _LN_EPS) ** -0.5).reshape(-1))
 
     def coin(self, vl: F32, proprio: F32, step: int) -> F32:
         """v_k (d,) from the raw pooled [h^v; h^l] (D_v + D_l,), proprio (D_p,), 1-based step."""
-        s1 = np.maximum(self.s1_w @ proprio + self.s1_b, 0.0)
-        s2 = np.maximum(self.s2_w @ s1 + self.s2_b, 0.0)
-        m1 = np.maximum(self.m1_w @ np.concatenate((vl, s2)) + self.m1_b, 0.0)
-        h = np.tanh(self._ln(self.pm_w @ m1 + self.pm_b) * self.ln_w + self.ln_b)
+        h1, m_in, m1, c_in, c1 = self._h1, self._m_in, self._m1, self._c_in, self._c1
+        np.maximum(self.s1_w @ proprio + self.s1_b, 0.0, out=h1[:-1])
+        m_in[: self._vl] = vl
+        np.maximum(self.s2_w @ h1, 0.0, out=m_in[self._vl : -1])
+        np.maximum(self.m1_w @ m_in, 0.0, out=m1[:-1])
+        h = np.tanh(self._ln(self.pm_w @ m1) * self.ln_w + self.ln_b)
         if self.cfg.use_step:
             k = min(max(int(step) - 1, 0), self.cfg.step_horizon - 1)
-            g = self.t_g[k] * h + self.t_b[k]
-            g = self._ln(g - (g.reshape(self.nb, -1) @ self._avg).repeat(self.cfg.proj_dim))
-            h = self.t_ew[k] * g + self.t_eb[k] + self.t_c[k] * h
-        c1 = np.maximum(self.c1_w @ h + self.c1_b, 0.0)
-        return self.c2_w @ c1 + self.c2_b  # type: ignore[no-any-return]
+            g = ((self.t_g[k] * h).reshape(self.nb, -1) @ self._centre).reshape(-1) + self.t_bc[k]
+            g = self._ln(g)
+            np.add(self.t_ew[k] * g + self.t_eb[k], self.t_c[k] * h, out=c_in[:-1])
+        else:
+            c_in[:-1] = h
+        np.maximum(self.c1_w @ c_in, 0.0, out=c1[:-1])
+        return cast(F32, self.c2_w @ c1)
 
     def score(self, vl: F32, proprio: F32, step: int) -> float:
         """s_k = ||v_k||^2 (a float, no unit) for one observation."""

@@ -122,6 +122,11 @@ def markdown(results: dict[str, Any], *, notes: Sequence[str] = ()) -> str:
         "AUROC: failure is the positive class. Time: estimator scoring per step, offline "
         "batch, µs (the VLA forward pass is not included).",
         "",
+        "Online @50 % is the paper's retrospective protocol: the checkpoint is placed with "
+        "the first-success step, so it knows the outcome's timing; when failures run to a "
+        "timeout, even the fixed-time rule can score well there. Online causal uses only the "
+        "prefix up to each task's shortest rollout and is the deploy-time view.",
+        "",
     ]
     head = ["Method"]
     for proto in PROTOCOLS:

@@ -80,3 +80,13 @@ def test_training_is_seeded(demos) -> None:
     b = train(samples, small_head(), cfg, progress=False)
     for (ka, va), (kb, vb) in zip(a.net.state_dict().items(), b.net.state_dict().items(), strict=True):
         assert ka == kb and torch.equal(va, vb)
+
+
+def test_off_support_starts_are_seen_pre_execution(trained) -> None:
+    eps, kinds = generate(SynthConfig(episodes=80, failure_rate=0.4, stall_share=0.0,
+                                      start_share=1.0, seed=6, **SMALL))
+    assert set(kinds) == {"", "start"}
+    fail = np.array([not e.success for e in eps])
+    s1 = np.array([score_steps(trained["vlaconf"], e.visual[:1], e.language[:1], e.proprio[:1],
+                               e.steps[:1])[0] for e in eps])
+    assert auroc(s1, fail) > 0.9
