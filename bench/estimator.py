@@ -37,6 +37,9 @@ def main() -> None:
     p.add_argument("--language-tokens", type=int, default=16)
     p.add_argument("--dim", type=int, default=256, help="token width (the built-in VLA's d)")
     p.add_argument("--proprio", type=int, default=8)
+    p.add_argument("--taps", type=int, default=16,
+                   help="distinct taps cycled through (fresh memory each step, as from a VLA)")
+    p.add_argument("--verbose", action="store_true", help="print more percentiles")
     p.add_argument("--mix-hidden", type=int, default=0, help="override HeadConfig.mix_hidden")
     a = p.parse_args()
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[-1]})
@@ -61,9 +64,9 @@ def main() -> None:
             language=rng.standard_normal((a.language_tokens, a.dim)).astype(np.float32),
             language_mask=np.arange(a.language_tokens) < a.language_tokens - 3,
         )
-        for _ in range(16)
+        for _ in range(a.taps)
     ]
-    props = rng.standard_normal((16, a.proprio)).astype(np.float32)
+    props = rng.standard_normal((a.taps, a.proprio)).astype(np.float32)
     fast = np.empty(a.steps, dtype=np.int64)
     step = 0
     for i in range(a.steps):
@@ -71,7 +74,7 @@ def main() -> None:
             est.reset()
             step = 0
         step += 1
-        tap, x = taps[i % 16], props[i % 16]
+        tap, x = taps[i % a.taps], props[i % a.taps]
         t0 = time.perf_counter_ns()
         est.update(tap, x, step)
         fast[i] = time.perf_counter_ns() - t0
@@ -79,7 +82,7 @@ def main() -> None:
     eager = np.empty(n_torch, dtype=np.int64)
     with torch.no_grad():
         for i in range(n_torch):
-            tap = taps[i % 16]
+            tap = taps[i % a.taps]
             t0 = time.perf_counter_ns()
             vt = torch.from_numpy(tap.visual)
             lt = torch.from_numpy(tap.language)
@@ -87,10 +90,14 @@ def main() -> None:
             lm = torch.from_numpy(tap.language_mask).to(torch.float32)
             v = (vm @ vt / vm.sum())[None]
             lg = (lm @ lt / lm.sum())[None]
-            net(v, lg, torch.from_numpy(props[i % 16])[None], torch.tensor([i % 300 + 1]))
+            net(v, lg, torch.from_numpy(props[i % a.taps])[None], torch.tensor([i % 300 + 1]))
             eager[i] = time.perf_counter_ns() - t0
     p50, p99 = _percentiles(fast[1000:])
+    if a.verbose:
+        print("estimator percentiles 50,90,95,98,99,99.9 [us]:",
+              np.percentile(fast[1000:] / 1e3, [50, 90, 95, 98, 99, 99.9]).round(1).tolist())
     _, t99 = _percentiles(eager[200:])
+    print(f"load_average_1min={os.getloadavg()[0]:.2f} cores={os.cpu_count()}")
     print(f"config visual={a.visual_tokens}x{a.dim} language={a.language_tokens}x{a.dim} "
           f"proprio={a.proprio} mix_hidden={cfg.mix_hidden} prior={cfg.use_prior}")
     print(f"estimator_step_p50_us={p50:.1f}")

@@ -26,8 +26,9 @@ class HeadConfig:
     # dominating z_k.
     state_hidden: int = 32
     # M_mix hidden width. Its first layer reads the whole pooled input and dominates
-    # the fast path's memory traffic: 128 keeps p99 under 100 us at 2 x 256 inputs.
-    mix_hidden: int = 128
+    # the fast path's memory traffic (2 branches x 64 x (D_v + D_l) floats); 64 keeps
+    # the batch-1 step near 40 us at 2 x 256 inputs (128 costs ~6 us more per step).
+    mix_hidden: int = 64
     # z_k width: 64 is plenty for a support estimate (the paper does not give it)
     # and keeps the batch-1 step cheap.
     feature_dim: int = 64

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
 
 import numpy as np
 import numpy.typing as npt
@@ -43,23 +42,37 @@ class ConfidenceReading:
     p_pre_execution: float | None = None
 
 
-def pool(states: F32 | None, mask: npt.NDArray[np.bool_] | None, dim: int, name: str) -> F32:
-    """(dim,) masked mean of (N, dim) token states, or the (dim,) pooled vector itself."""
+def _check_stream(states: F32 | None, dim: int, name: str) -> F32 | None:
     if dim == 0:
-        return np.zeros(0, dtype=np.float32)
+        return None
     if states is None:
         raise ValueError(f"FeatureTap.{name} is empty but the estimator expects {dim} features")
     if states.shape[-1] != dim:
         raise ValueError(
             f"FeatureTap.{name} has width {states.shape[-1]}, the estimator expects {dim}"
         )
-    if states.ndim == 1:
-        return np.asarray(states, dtype=np.float32)
-    states = np.asarray(states, dtype=np.float32)
-    if mask is None:
-        return cast(F32, states.sum(axis=0) * np.float32(1.0 / states.shape[0]))
-    # a matvec with the 0/1 mask is ~3x cheaper than a masked mean in numpy
-    return cast(F32, (mask.astype(np.float32) @ states) * np.float32(1.0 / np.count_nonzero(mask)))
+    return states
+
+
+def pool_into(out: F32, states: F32 | None, mask: npt.NDArray[np.bool_] | None, name: str) -> None:
+    """Write the (D,) masked mean of (N, D) token states, or the (D,) pooled vector, to out."""
+    st = _check_stream(states, out.shape[0], name)
+    if st is None:
+        return
+    if st.ndim == 1:
+        out[:] = st
+    elif mask is None:
+        np.sum(st, axis=0, out=out)
+        out *= np.float32(1.0 / st.shape[0])
+    else:  # a matvec with the mask / count is ~3x cheaper than a masked mean in numpy
+        np.matmul(np.divide(mask, np.float32(np.count_nonzero(mask)), dtype=np.float32), st, out=out)
+
+
+def pool(states: F32 | None, mask: npt.NDArray[np.bool_] | None, dim: int, name: str) -> F32:
+    """(dim,) masked mean of (N, dim) token states, or the (dim,) pooled vector itself."""
+    out = np.zeros(dim, dtype=np.float32)
+    pool_into(out, states, mask, name)
+    return out
 
 
 class Estimator:
@@ -102,9 +115,10 @@ class Estimator:
             raise ValueError(
                 f"proprio has shape {x.shape}, the estimator expects ({cfg.proprio_dim},)"
             )
-        v = pool(tap.visual, tap.visual_mask, cfg.visual_dim, "visual")
-        lang = pool(tap.language, tap.language_mask, cfg.language_dim, "language")
-        s = self._fast.score(np.concatenate((v, lang)), x, step)
+        fast = self._fast
+        pool_into(fast.visual_in, tap.visual, tap.visual_mask, "visual")
+        pool_into(fast.language_in, tap.language, tap.language_mask, "language")
+        s = fast.score_buffered(x, step)
         first = self._agg.count == 0
         u_mean, u_max = self._agg.push(s)
         self._last_step = step

@@ -143,34 +143,55 @@ class FastScorer:
         self._m1 = np.ones(nb * cfg.mix_hidden + 1, np.float32)
         self._c_in = np.ones(nb * pd + 1, np.float32)
         self._c1 = np.ones(nb * cfg.head_hidden + 1, np.float32)
+        # (nb, proj_dim) views for the LayerNorm / FiLM section
+        self.ln_w2, self.ln_b2 = self.ln_w.reshape(nb, pd), self.ln_b.reshape(nb, pd)
+        self._c_in2 = self._c_in[:-1].reshape(nb, pd)
         if cfg.use_step:
-            # (K, nb * proj_dim) tables indexed by k_hat; beta is stored centred, since
-            # the post-affine LN subtracts the mean of (1 + gamma) * h + beta.
-            self.t_g = cat_t(brs, "t_g")
-            t_b = np.concatenate([b["t_b"] for b in brs], axis=1).reshape(-1, nb, pd)
-            self.t_bc = _f32((t_b - t_b.mean(axis=2, keepdims=True)).reshape(-1, nb * pd))
-            self.t_ew, self.t_eb, self.t_c = cat_t(brs, "t_ew"), cat_t(brs, "t_eb"), cat_t(brs, "t_c")
+            # (K, nb, proj_dim) tables indexed by k_hat. beta is stored centred, since the
+            # post-affine LN subtracts the mean of (1 + gamma) * h + beta; (1 + gamma) and
+            # (1 - eta) share one table so one multiply gives both products with h.
+            def table(key: str) -> npt.NDArray[np.float64]:
+                return np.concatenate([b[key] for b in brs], axis=1).reshape(-1, nb, pd)
 
-    def _ln(self, hc: F32) -> F32:
-        """Normalise already-centred (nb * n,) segments to unit variance."""
-        h2 = hc.reshape(self.nb, -1)
-        return cast(F32, (h2 * ((h2 * h2) @ self._avg + _LN_EPS) ** -0.5).reshape(-1))
+            self.t_gc = _f32(np.stack([table("t_g"), table("t_c")], axis=1))
+            t_b = table("t_b")
+            self.t_bc = _f32(t_b - t_b.mean(axis=2, keepdims=True))
+            self.t_ew, self.t_eb = _f32(table("t_ew")), _f32(table("t_eb"))
+
+    def _inv_std(self, hc: F32) -> F32:
+        """(nb, 1) LayerNorm 1/sqrt(var + eps) of already-centred (nb, n) rows."""
+        return cast(F32, ((hc * hc) @ self._avg + _LN_EPS) ** -0.5)
+
+    @property
+    def visual_in(self) -> F32:
+        """(D_v,) view of the input buffer: pool h^v straight into it, then `score_buffered`."""
+        return self._m_in[: self.cfg.visual_dim]
+
+    @property
+    def language_in(self) -> F32:
+        """(D_l,) view of the input buffer for h^l."""
+        return self._m_in[self.cfg.visual_dim : self._vl]
 
     def coin(self, vl: F32, proprio: F32, step: int) -> F32:
         """v_k (d,) from the raw pooled [h^v; h^l] (D_v + D_l,), proprio (D_p,), 1-based step."""
+        self._m_in[: self._vl] = vl
+        return self.coin_buffered(proprio, step)
+
+    def coin_buffered(self, proprio: F32, step: int) -> F32:
+        """v_k (d,) with [h^v; h^l] already written to `visual_in` / `language_in`."""
         h1, m_in, m1, c_in, c1 = self._h1, self._m_in, self._m1, self._c_in, self._c1
         np.maximum(self.s1_w @ proprio + self.s1_b, 0.0, out=h1[:-1])
-        m_in[: self._vl] = vl
         np.maximum(self.s2_w @ h1, 0.0, out=m_in[self._vl : -1])
         np.maximum(self.m1_w @ m_in, 0.0, out=m1[:-1])
-        h = np.tanh(self._ln(self.pm_w @ m1) * self.ln_w + self.ln_b)
+        p = (self.pm_w @ m1).reshape(self.nb, -1)  # centred: the mean is folded into pm_w
+        h = np.tanh(p * self._inv_std(p) * self.ln_w2 + self.ln_b2)
         if self.cfg.use_step:
             k = min(max(int(step) - 1, 0), self.cfg.step_horizon - 1)
-            g = ((self.t_g[k] * h).reshape(self.nb, -1) @ self._centre).reshape(-1) + self.t_bc[k]
-            g = self._ln(g)
-            np.add(self.t_ew[k] * g + self.t_eb[k], self.t_c[k] * h, out=c_in[:-1])
+            gc = self.t_gc[k] * h  # [(1 + gamma) * h, (1 - eta) * h]
+            g = gc[0] @ self._centre + self.t_bc[k]
+            np.add(self.t_ew[k] * (g * self._inv_std(g)) + self.t_eb[k], gc[1], out=self._c_in2)
         else:
-            c_in[:-1] = h
+            self._c_in2[:] = h
         np.maximum(self.c1_w @ c_in, 0.0, out=c1[:-1])
         return cast(F32, self.c2_w @ c1)
 
@@ -179,7 +200,7 @@ class FastScorer:
         v = self.coin(vl, proprio, step)
         return float(v @ v)
 
-
-def cat_t(brs: list[dict[str, npt.NDArray[np.float64]]], key: str) -> F32:
-    """(K, nb * n) step table: each branch's (K, n) table side by side."""
-    return _f32(np.concatenate([b[key] for b in brs], axis=1))
+    def score_buffered(self, proprio: F32, step: int) -> float:
+        """s_k with the pooled inputs already in `visual_in` / `language_in`."""
+        v = self.coin_buffered(proprio, step)
+        return float(v @ v)
