@@ -83,6 +83,7 @@ class Estimator:
         cfg = checkpoint.net.cfg
         self.cfg = cfg
         self._fast = FastScorer(checkpoint.net)
+        self._visual_in, self._language_in = self._fast.visual_in, self._fast.language_in
         self._agg = PrefixAggregator()
         self._last_step = 0
         cal = checkpoint.calibration
@@ -115,10 +116,9 @@ class Estimator:
             raise ValueError(
                 f"proprio has shape {x.shape}, the estimator expects ({cfg.proprio_dim},)"
             )
-        fast = self._fast
-        pool_into(fast.visual_in, tap.visual, tap.visual_mask, "visual")
-        pool_into(fast.language_in, tap.language, tap.language_mask, "language")
-        s = fast.score_buffered(x, step)
+        pool_into(self._visual_in, tap.visual, tap.visual_mask, "visual")
+        pool_into(self._language_in, tap.language, tap.language_mask, "language")
+        s = self._fast.score_buffered(x, step)
         first = self._agg.count == 0
         u_mean, u_max = self._agg.push(s)
         self._last_step = step
