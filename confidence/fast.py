@@ -93,12 +93,12 @@ def _f32(a: npt.NDArray[np.float64]) -> F32:
 class FastScorer:
     """s_k for one observation of pooled features, in numpy float32.
 
-    All branch activations are flat (nb * width,) vectors and every per-branch
-    Linear is one block-diagonal matvec; biases ride along as a last weight column
-    against a constant 1 kept at the end of preallocated activation buffers.
-    numpy's per-call overhead (~0.5-1 us), not arithmetic, dominates at these
-    sizes, so the step costs about 45 numpy calls. Not thread-safe (the buffers):
-    one instance per control loop.
+    Branch activations are flat (nb * width,) vectors (the LayerNorm / FiLM section
+    works on (nb, proj_dim) views of them) and every per-branch Linear is one
+    block-diagonal matvec; biases ride along as a last weight column against a
+    constant 1 kept at the end of preallocated activation buffers. numpy's per-call
+    overhead (~0.5 us), not arithmetic, dominates at these sizes: a step is about 35
+    numpy calls. Not thread-safe (the buffers): one instance per control loop.
     """
 
     def __init__(self, net: VLAConfNet) -> None:
