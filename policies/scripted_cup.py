@@ -20,6 +20,7 @@ import numpy as np
 
 from vlaconf.policies.base import Observation, PolicyMetadata, PolicyOutput
 from vlaconf.policies.ik import FloatArray, PoseIK
+from vlaconf.sim.task_config import CupOnTableConfig
 from vlaconf.sim.world import SimWorld
 
 
@@ -47,6 +48,8 @@ class ScriptedCupExpert:
         self._ik = PoseIK(ik_model, tcp_frame, rest=world.arm.home)
         _, self._down = self._ik.fk(world.arm.home)  # hand pointing down, home yaw
         task = world.task_config
+        if not isinstance(task, CupOnTableConfig):
+            raise TypeError(f"ScriptedCupExpert drives cup_on_table, not {task.name}")
         self._cup_r = task.cup.radius
         self._cup_h = task.cup.height
         self._goal_xy = np.asarray(task.region.center, dtype=np.float64)

@@ -17,7 +17,7 @@ from vlaconf.drivers.mujoco_arm import MujocoArm
 from vlaconf.drivers.mujoco_camera import MujocoCamera
 from vlaconf.drivers.mujoco_gripper import MujocoGripper
 from vlaconf.policies.base import Policy
-from vlaconf.policies.scripted_cup import ScriptedCupExpert
+from vlaconf.policies.experts import build_expert
 from vlaconf.runtime.clock import Clock, LockstepClock, RealtimeClock
 from vlaconf.runtime.config import LoopConfig
 from vlaconf.sim.scene import SCENE_CAMERA, WRIST_CAMERA
@@ -98,5 +98,5 @@ def build_sim_stack(robot: RobotDescription, task: TaskConfig, loop: LoopConfig,
 
 def build_policy(name: str, stack: SimStack, robot: RobotDescription) -> Policy:
     if name == "scripted":
-        return ScriptedCupExpert(stack.world, robot.build_pinocchio(), robot.tcp_frame)
+        return build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame)
     raise ValueError(f"unknown policy {name!r} (known: {', '.join(POLICIES)})")

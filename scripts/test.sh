@@ -10,5 +10,6 @@ PY="${PYTHON:-python3.11}"
 .venv/bin/python -m pip install -q -c constraints/dev.txt -e '.[dev]'
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 .venv/bin/ruff check .
-.venv/bin/mypy -p vlaconf.runtime -p vlaconf.drivers -p vlaconf.supervisor -p vlaconf.confidence
+.venv/bin/mypy -p vlaconf.runtime -p vlaconf.drivers -p vlaconf.supervisor -p vlaconf.confidence \
+  -p vlaconf.sim -p vlaconf.policies -p vlaconf.teleop
 exec .venv/bin/python -m pytest -q "$@"

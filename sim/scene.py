@@ -13,14 +13,16 @@ replaced with what the drivers expect:
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-
 import mujoco
 import numpy as np
 
 from vlaconf.sim.assets import ArmAsset
-from vlaconf.sim.task_config import CamerasConfig, TaskConfig
+from vlaconf.sim.geometry import tilt_deg
+from vlaconf.sim.scene_handles import SceneHandles
+from vlaconf.sim.task_base import Task
+from vlaconf.sim.task_config import BaseTaskConfig, CamerasConfig
+
+__all__ = ["SceneHandles", "build_scene", "tilt_deg"]
 
 PHYSICS_DT = 0.002  # [s] the design's physics step
 ARM_PREFIX = ""  # the arm keeps its own names in the world
@@ -33,19 +35,6 @@ GRIPPER_CLOSED_TARGET = -0.01  # [m] below zero width so a closed hand keeps squ
 TCP_SITE = "tcp"
 SCENE_CAMERA = "scene"
 WRIST_CAMERA = "wrist"
-
-
-@dataclass(frozen=True, kw_only=True)
-class SceneHandles:
-    """Names the drivers and tasks look up in the compiled model."""
-
-    arm_joints: tuple[str, ...]
-    arm_actuators: tuple[str, ...]
-    gripper_actuator: str
-    gripper_tendon: str
-    tcp_site: str
-    finger_bodies: tuple[str, ...]
-    cameras: tuple[str, ...]
 
 
 def _look_at_xyaxes(pos: list[float], lookat: list[float]) -> list[float]:
@@ -61,10 +50,7 @@ def _look_at_xyaxes(pos: list[float], lookat: list[float]) -> list[float]:
 
 
 def _load_arm(arm: ArmAsset) -> mujoco.MjSpec:
-    if arm.model.suffix == ".urdf":
-        spec = mujoco.MjSpec.from_file(str(arm.model))
-    else:
-        spec = mujoco.MjSpec.from_file(str(arm.model))
+    spec = mujoco.MjSpec.from_file(str(arm.model))
     if arm.mesh_dir is not None:
         spec.meshdir = str(arm.mesh_dir)
     return spec
@@ -115,12 +101,24 @@ def _add_gripper(spec: mujoco.MjSpec, arm: ArmAsset) -> tuple[str, ...]:
     return fingers
 
 
-def _add_environment(spec: mujoco.MjSpec, task: TaskConfig) -> None:
+_INTEGRATORS = {"implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+                "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT,
+                "Euler": mujoco.mjtIntegrator.mjINT_EULER, "RK4": mujoco.mjtIntegrator.mjINT_RK4}
+_SOLVERS = {"Newton": mujoco.mjtSolver.mjSOL_NEWTON, "CG": mujoco.mjtSolver.mjSOL_CG,
+            "PGS": mujoco.mjtSolver.mjSOL_PGS}
+_CONES = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}
+
+
+def _add_environment(spec: mujoco.MjSpec, task: BaseTaskConfig) -> None:
     world = spec.worldbody
-    spec.option.timestep = PHYSICS_DT
-    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
-    spec.option.impratio = 10.0
+    ph = task.physics
+    spec.option.timestep = ph.timestep
+    spec.option.integrator = _INTEGRATORS[ph.integrator]
+    spec.option.solver = _SOLVERS[ph.solver]
+    spec.option.iterations = ph.iterations
+    spec.option.tolerance = ph.tolerance
+    spec.option.cone = _CONES[ph.cone]
+    spec.option.impratio = ph.impratio
     spec.visual.global_.offwidth = 1920
     spec.visual.global_.offheight = 1080
     spec.visual.quality.shadowsize = 0  # shadows cost 5x per frame on llvmpipe (FACTS.md)
@@ -135,27 +133,6 @@ def _add_environment(spec: mujoco.MjSpec, task: TaskConfig) -> None:
     world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX,
                    size=[t.half_size[0], t.half_size[1], 0.02],
                    pos=[t.center[0], t.center[1], -0.02], rgba=t.rgba, friction=[0.8, 0.01, 0.001])
-    r = task.region
-    # A flat decal: drawn on the table, never touched (the cup rests on the table box).
-    world.add_geom(name="target_region", type=mujoco.mjtGeom.mjGEOM_BOX,
-                   size=[r.half_size[0], r.half_size[1], 0.0005],
-                   pos=[r.center[0], r.center[1], 0.0006], rgba=r.rgba, contype=0, conaffinity=0)
-
-
-def _add_cup(spec: mujoco.MjSpec, task: TaskConfig) -> None:
-    c = task.cup
-    body = spec.worldbody.add_body(name="cup", pos=[0.5, 0.2, c.height / 2])
-    body.add_freejoint(name="cup_free")
-    body.add_geom(name="cup_body", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
-                  size=[c.radius, c.height / 2, 0], mass=c.mass, rgba=c.colors[0],
-                  friction=[c.friction, 0.01, 0.001], condim=4)
-    # Rim and handle are drawn only; the grasp is on the body.
-    body.add_geom(name="cup_rim", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
-                  size=[c.radius * 1.04, 0.004, 0], pos=[0, 0, c.height / 2 - 0.004],
-                  rgba=[0.95, 0.95, 0.95, 1], contype=0, conaffinity=0, mass=0)
-    body.add_geom(name="cup_handle", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-                  fromto=[c.radius, 0, c.height * 0.3, c.radius + 0.02, 0, 0],
-                  size=[0.006, 0, 0], rgba=c.colors[0], contype=0, conaffinity=0, mass=0)
 
 
 def _add_cameras(spec: mujoco.MjSpec, cams: CamerasConfig, arm: ArmAsset) -> tuple[str, ...]:
@@ -175,14 +152,14 @@ def _add_cameras(spec: mujoco.MjSpec, cams: CamerasConfig, arm: ArmAsset) -> tup
     return tuple(names)
 
 
-def build_scene(arm: ArmAsset, task: TaskConfig) -> tuple[mujoco.MjSpec, SceneHandles]:
+def build_scene(arm: ArmAsset, task: Task) -> tuple[mujoco.MjSpec, SceneHandles]:
     """The task's full scene as an `MjSpec` (not compiled) and the names drivers need."""
     spec = _load_arm(arm)
     actuators = _configure_arm(spec, arm)
     fingers = _add_gripper(spec, arm)
-    _add_environment(spec, task)
-    _add_cup(spec, task)
-    cameras = _add_cameras(spec, task.cameras, arm)
+    _add_environment(spec, task.config)
+    task.build(spec)
+    cameras = _add_cameras(spec, task.config.cameras, arm)
     handles = SceneHandles(
         arm_joints=arm.joints,
         arm_actuators=actuators,
@@ -193,8 +170,3 @@ def build_scene(arm: ArmAsset, task: TaskConfig) -> tuple[mujoco.MjSpec, SceneHa
         cameras=cameras,
     )
     return spec, handles
-
-
-def tilt_deg(xmat: np.ndarray) -> float:
-    """Angle between a body's z axis (row-major 3x3 `xmat`) and world z [deg]."""
-    return math.degrees(math.acos(float(np.clip(xmat.reshape(3, 3)[2, 2], -1.0, 1.0))))

@@ -12,7 +12,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from vlaconf.configs.loader import StrictModel, builtin_path, load_model
+from vlaconf.configs.loader import StrictModel, builtin_path
 
 Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -88,6 +88,34 @@ class CamerasConfig(StrictModel):
     wrist: WristCameraConfig = WristCameraConfig()
 
 
+class PhysicsConfig(StrictModel):
+    """Solver settings of a task's scene. The defaults suit rigid objects; cloth needs
+    Newton with more iterations (FACTS.md: towel settings that fold by friction)."""
+
+    timestep: Annotated[float, Field(gt=0.0002, le=0.01)] = 0.002
+    integrator: Literal["implicitfast", "implicit", "Euler", "RK4"] = "implicitfast"
+    solver: Literal["Newton", "CG", "PGS"] = "Newton"
+    iterations: Annotated[int, Field(ge=1, le=1000)] = 100
+    tolerance: Annotated[float, Field(gt=0, le=1e-3)] = 1e-8
+    cone: Literal["elliptic", "pyramidal"] = "elliptic"
+    impratio: Annotated[float, Field(ge=1, le=100)] = 10.0
+
+
+class BaseTaskConfig(StrictModel):
+    """What every task config has; a task adds its objects and success settings."""
+
+    name: str
+    instruction: str = Field(min_length=1)
+    paraphrases: list[str] = []
+    # Episode time limit [s]; the episode ends at success or here.
+    time_limit_s: Annotated[float, Field(gt=0, le=600)] = 30.0
+    # Joint noise added to the robot's start pose per episode [rad, uniform +-].
+    start_pose_noise: Annotated[float, Field(ge=0, le=0.3)] = 0.0
+    table: TableConfig = TableConfig()
+    cameras: CamerasConfig
+    physics: PhysicsConfig = PhysicsConfig()
+
+
 class CupSuccessConfig(StrictModel):
     # Upright: the cup's axis within this angle of vertical.
     max_tilt_deg: Annotated[float, Field(gt=0, le=90)] = 15.0
@@ -97,27 +125,22 @@ class CupSuccessConfig(StrictModel):
     region_margin: Annotated[float, Field(ge=0, le=0.1)] = 0.0
 
 
-class CupOnTableConfig(StrictModel):
+class CupOnTableConfig(BaseTaskConfig):
     name: Literal["cup_on_table"]
-    instruction: str = Field(min_length=1)
-    paraphrases: list[str] = []
-    # Episode time limit [s]; the episode ends at success or here.
-    time_limit_s: Annotated[float, Field(gt=0, le=600)] = 30.0
-    # Joint noise added to the robot's start pose per episode [rad, uniform +-].
-    start_pose_noise: Annotated[float, Field(ge=0, le=0.3)] = 0.0
-    table: TableConfig = TableConfig()
     region: RegionConfig
     cup: CupConfig
-    cameras: CamerasConfig
     success: CupSuccessConfig = CupSuccessConfig()
 
 
-TaskConfig = CupOnTableConfig
+# Every task config is a BaseTaskConfig; `vlaconf.sim.tasks` maps names to the concrete model.
+TaskConfig = BaseTaskConfig
 
 
-def load_task(name_or_path: str | Path) -> TaskConfig:
-    """Load a shipped task by name or a task YAML by path."""
+def load_task(name_or_path: str | Path) -> BaseTaskConfig:
+    """Load a shipped task by name or a task YAML by path, validated as its task's model."""
+    from vlaconf.sim.tasks import load_task_config
+
     path = Path(name_or_path)
     if path.suffix not in (".yaml", ".yml"):
         path = builtin_path("tasks", str(name_or_path))
-    return load_model(CupOnTableConfig, path)
+    return load_task_config(path)

@@ -21,9 +21,10 @@ import mujoco
 import numpy as np
 
 from vlaconf.sim.assets import ArmAsset
-from vlaconf.sim.cup_on_table import CupOnTable, CupStatus
 from vlaconf.sim.scene import build_scene
-from vlaconf.sim.task_config import TaskConfig
+from vlaconf.sim.task_base import TaskStatus
+from vlaconf.sim.task_config import BaseTaskConfig
+from vlaconf.sim.tasks import make_task
 
 StepCallback = Callable[[mujoco.MjModel, mujoco.MjData], None]
 
@@ -40,13 +41,14 @@ class Snapshot:
 class SimWorld:
     """A task scene with seeded resets and a lock-protected step."""
 
-    def __init__(self, arm: ArmAsset, task: TaskConfig):
-        spec, self.handles = build_scene(arm, task)
+    def __init__(self, arm: ArmAsset, task: BaseTaskConfig):
+        self.task = make_task(task)
+        spec, self.handles = build_scene(arm, self.task)
         self.model: mujoco.MjModel = spec.compile()
         self.data = mujoco.MjData(self.model)
         self.arm = arm
         self.task_config = task
-        self.task = CupOnTable(task, self.model, self.handles)
+        self.task.bind(self.model, self.handles)
         self.lock = threading.RLock()
         self._pre_step: list[StepCallback] = []
         self._reset_hooks: list[Callable[[], None]] = []
@@ -119,12 +121,11 @@ class SimWorld:
             return Snapshot(self.time, self.data.qpos.copy(), self.data.qvel.copy())
 
     def privileged_state(self) -> dict[str, np.ndarray]:
-        """Task object poses for scripted experts: `cup_pos` (3,) [m], `cup_rot` (9,) row-major."""
+        """Task object state for scripted experts (see the task's `privileged`)."""
         with self.lock:
-            pos, rot = self.task.cup_pose(self.data)
-        return {"cup_pos": pos, "cup_rot": rot.reshape(9)}
+            return self.task.privileged(self.data)
 
-    def status(self) -> CupStatus:
+    def status(self) -> TaskStatus:
         with self.lock:
             return self.task.evaluate(self.data)
 

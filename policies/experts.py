@@ -1,0 +1,29 @@
+"""Scripted experts by task name (each reads privileged sim state; see `Observation.sim_state`)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from vlaconf.policies.base import Policy
+from vlaconf.policies.scripted_cup import ScriptedCupExpert
+from vlaconf.sim.world import SimWorld
+
+ExpertFactory = Callable[[SimWorld, Any, str], Policy]
+
+_EXPERTS: dict[str, ExpertFactory] = {
+    "cup_on_table": ScriptedCupExpert,
+}
+
+
+def expert_tasks() -> tuple[str, ...]:
+    return tuple(_EXPERTS)
+
+
+def build_expert(world: SimWorld, ik_model: Any, tcp_frame: str) -> Policy:
+    """The scripted expert of the world's task; `ik_model` is the arm's Pinocchio model."""
+    name = world.task_config.name
+    factory = _EXPERTS.get(name)
+    if factory is None:
+        raise ValueError(f"no scripted expert for task {name!r} (have: {', '.join(_EXPERTS)})")
+    return factory(world, ik_model, tcp_frame)
