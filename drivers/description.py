@@ -140,6 +140,7 @@ class RobotDescription:
             hand_body=self.mjcf_hand_body,
             tcp_offset=self.tcp_offset,
             home=self.home,
+            dq_max=self.limits.dq_max * self.dynamics_factor,
             gripper_max_width=self.gripper_max_width,
             gripper_max_force=self.gripper_max_force,
         )

@@ -28,7 +28,9 @@ from vlaconf.sim.world import SimWorld
 class CupExpertConfig:
     chunk: int = 16  # H rows, as the built-in VLA emits
     control_hz: float = 15.0
-    speed: float = 0.18  # [m/s] TCP speed: inside the FR3's joint limits at dynamics 0.4
+    # [m/s] TCP speed on straight segments; rows are shortened where a joint would exceed the
+    # speeds the driver delivers (joint 2 saturates first on the FR3 at dynamics 0.4).
+    speed: float = 0.18
     approach_height: float = 0.13  # [m] above the cup's centre before descending
     carry_height: float = 0.20  # [m] TCP height while carrying
     grasp_height_frac: float = 0.55  # grasp at this fraction of the cup's height
@@ -53,6 +55,7 @@ class ScriptedCupExpert:
         self._cup_r = task.cup.radius
         self._cup_h = task.cup.height
         self._goal_xy = np.asarray(task.region.center, dtype=np.float64)
+        self._dq_max = world.arm.dq_max * 0.95  # margin for the servo's tracking overshoot
         self._closed_since: float | None = None
         self._last_plan: tuple[int, FloatArray] | None = None
         self._hold_at = np.zeros(3)
@@ -173,11 +176,26 @@ class ScriptedCupExpert:
         step = c.speed / c.control_hz
         delta = waypoint - tcp
         dist = float(np.linalg.norm(delta))
+        direction = delta / dist if dist > 1e-9 else np.zeros(3)
         rows = np.empty((c.chunk, 8))
-        q_prev = q
-        for i in range(c.chunk):
-            frac = 1.0 if dist < 1e-9 else min(1.0, i * step / dist)
-            q_prev = self._ik.solve(q_prev, tcp + frac * delta, self._down)
+        rows[:, 7] = closure
+        rows[0, :7] = q
+        q_prev, s = q, 0.0
+        for i in range(1, c.chunk):
+            q_prev, s = self._advance(q_prev, tcp, direction, s, min(dist, s + step))
             rows[i, :7] = q_prev
-            rows[i, 7] = closure
         return rows
+
+    def _advance(self, q_prev: FloatArray, start: FloatArray, direction: FloatArray, s: float,
+                 s_next: float) -> tuple[FloatArray, float]:
+        """One row further along the line: from arc length `s` towards `s_next` [m], shortened
+        where the joints would exceed the speeds the driver delivers (near singular postures
+        a Cartesian step costs more joint motion), so the chunk is what the arm can follow."""
+        per_row = self._dq_max / self.config.control_hz
+        for _ in range(4):
+            q = self._ik.solve(q_prev, start + s_next * direction, self._down)
+            ratio = float(np.max(np.abs(q - q_prev) / per_row))
+            if ratio <= 1.0:
+                return q, s_next
+            s_next = s + (s_next - s) * 0.95 / ratio
+        return q_prev, s  # no admissible progress this row: stay (the next chunk re-plans)

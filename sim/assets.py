@@ -24,6 +24,7 @@ class ArmAsset:
     q_min, q_max: joint ranges [rad] that overwrite the model's own.
     hand_body: MuJoCo body of the hand; the TCP site is placed `tcp_offset` [m] along its z.
     home: the pose the arm is reset to before an episode's randomisation [rad].
+    dq_max: (7,) joint speed limits times the dynamics factor [rad/s].
     """
 
     name: str
@@ -35,5 +36,8 @@ class ArmAsset:
     hand_body: str
     tcp_offset: float
     home: npt.NDArray[np.float64]
+    # Joint speeds the arm driver will deliver [rad/s]: the limits times the dynamics factor.
+    # Scripted experts keep their chunks inside them, so what they plan is what happens.
+    dq_max: npt.NDArray[np.float64]
     gripper_max_width: float
     gripper_max_force: float

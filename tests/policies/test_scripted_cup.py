@@ -131,9 +131,6 @@ def test_chunks_shape_finite_and_inside_limits(
         assert np.all(step <= lim.dq_max * CONTROL_DT), (step / (lim.dq_max * CONTROL_DT)).max()
 
 
-@pytest.mark.xfail(strict=True, reason="CupExpertConfig.speed (0.18 m/s) is documented as "
-                   "inside the joint limits at dynamics 0.4, but its chunks ask joint 2 for "
-                   "up to ~1.35x the scaled limit (reported)")
 def test_chunks_inside_scaled_velocity_limits(
         episode: tuple[int | None, list[np.ndarray], list[str], int],
         robot: RobotDescription) -> None:
