@@ -39,6 +39,7 @@ def main() -> None:
                        policy=build_policy("scripted", stack, robot), clock=stack.clock,
                        env=stack.env, config=cfg, record_images=True)
     total, overruns, sim_s, wall_s, episodes = CycleStats(), 0, 0.0, 0.0, 0
+    reasons: list[str] = []
     t_end = time.perf_counter() + args.seconds
     try:
         with Progress(transient=True) as bar:
@@ -50,6 +51,7 @@ def main() -> None:
                                    time_limit_s=max(1.0, min(task.time_limit_s, left)))
                 result = asyncio.run(loop.run_episode(spec))
                 total.add(result.stats)
+                reasons.append(result.reason)
                 overruns += stack.clock.overruns
                 sim_s += result.sim_duration_s
                 wall_s += result.wall_duration_s
@@ -67,6 +69,8 @@ def main() -> None:
     print(f"observe_p99_ms={np.percentile(total.observe_ms, 99):.3f}")
     print(f"starved_cycles={total.starved}")
     print(f"overruns={overruns}")
+    print(f"stale_frames={total.stale_frames}")
+    print(f"# episode outcomes: {', '.join(reasons)}")
     print(f"# {len(total.overhead_ms)} cycles at {cfg.control_hz:g} Hz over {episodes} episodes, "
           f"{wall_s:.1f} s wall / {sim_s:.1f} s sim, slips {stack.env.runner.slips if stack.env.runner else 0}")
 

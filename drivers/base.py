@@ -15,6 +15,10 @@ import numpy as np
 import numpy.typing as npt
 
 from vlaconf.drivers.description import JointLimits
+from vlaconf.sim.l515_model import Intrinsics
+
+__all__ = ["Arm", "ArmState", "Camera", "DriverError", "Frame", "Gripper", "GripperState",
+           "Intrinsics", "InvalidCommandError", "StaleFrameError"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -65,7 +69,7 @@ class Frame:
     """One camera frame.
 
     rgb: (H, W, 3) uint8. depth: (H, W) uint16 Z16 counts or None; metres = counts *
-    depth_scale. timestamp: capture time [s]; index: frame counter (gaps = drops).
+    depth_scale. timestamp: capture time [s]; index: capture counter (gaps = drops).
     """
 
     camera: str
@@ -74,6 +78,7 @@ class Frame:
     depth_scale: float
     timestamp: float
     index: int
+    intrinsics: Intrinsics | None = None  # of the colour stream (depth is aligned to it)
 
 
 @runtime_checkable

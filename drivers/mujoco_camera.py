@@ -1,62 +1,130 @@
-"""The simulated camera: RGB and Z16 depth in L515 units from a MuJoCo camera.
+"""The simulated camera (an L515 by default): RGB and Z16 depth with the sensor's timing.
 
-Depth is quantised like the L515's Z16 stream: counts of `DEPTH_SCALE` (0.00025 m),
-0 where nothing is in range (closer than `MIN_RANGE` or beyond 65535 counts).
+Timing, as on the real sensor:
+- frames are captured on a fixed cadence (`fps`, 30 for the L515): at each frame
+  slot the physics step copies the state it needs (a few microseconds), so the
+  image shows the world at its capture `timestamp`, not when it is rendered;
+- a frame becomes available `latency` seconds after capture;
+- `index` counts capture slots, so a gap means dropped frames.
 
-Two cadences, as the world's clock has two modes:
-- lockstep: a frame is rendered on demand when simulation time has reached the
-  next frame slot (1 / fps), from the current state, so runs are deterministic;
-- real time: a render thread renders at `fps` from a shadow copy of the state taken
-  under the world lock (rendering from the live `MjData` while physics steps on
-  another thread can see torn states), so the control loop never waits for a frame.
+Rendering happens at an internal resolution (`render_size`) and is resized to the
+stream size (`width` x `height`, 1280 x 720 for the L515's colour default); depth is
+quantised to Z16 counts of 0.00025 m with the L515's minimum range, with the noise
+and dropout model of `sim/l515_model.py`, seeded per frame so episodes replay.
+
+Two cadences of rendering, as the world's clock has two modes:
+- lockstep: the newest available frame is rendered on demand from its slot's copy of
+  the state, so runs are deterministic;
+- real time: a niced render thread renders the newest available slot at most
+  `max_render_hz` times a second (CPU rendering costs tens of ms per frame here);
+  slots it never renders are dropped frames.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import os
 import threading
 import time
+import zlib
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
 from vlaconf.drivers.base import DriverError, Frame, StaleFrameError
+from vlaconf.sim.l515_model import (
+    DEPTH_SCALE,
+    MIN_RANGE,
+    Intrinsics,
+    NoiseModel,
+    apply_noise,
+    pinhole,
+    resize_depth,
+    resize_rgb,
+    to_z16,
+)
 from vlaconf.sim.world import SimWorld
 
-DEPTH_SCALE = 0.00025  # [m per count] the L515's depth unit (not the D400's 0.001)
-MIN_RANGE = 0.25  # [m] the L515's minimum range
+__all__ = ["DEPTH_SCALE", "MIN_RANGE", "MujocoCamera", "to_z16"]
+
+
+@dataclass(frozen=True)
+class _Slot:
+    index: int  # device frame counter
+    k: int  # slot number within the episode (seeds the noise: episodes replay)
+    time: float
+    qpos: np.ndarray
+    qvel: np.ndarray
 
 
 class MujocoCamera:
     def __init__(self, world: SimWorld, camera: str, *, width: int, height: int, fps: float,
-                 depth: bool, realtime: bool):
+                 depth: bool, realtime: bool, render_size: tuple[int, int] | None = None,
+                 latency: float = 0.0, noise: NoiseModel | None = None,
+                 max_render_hz: float = 10.0):
+        """width, height: stream size [px]; render_size: (width, height) rendered internally
+        (default: the stream size); latency [s] from capture to availability."""
         if camera not in world.handles.cameras:
             raise DriverError(f"scene has no camera {camera!r} (has {world.handles.cameras})")
-        self._world = world
-        self._camera = camera
-        self._size = (height, width)
+        self._world, self._camera = world, camera
+        self._out = (width, height)
+        self._render_wh = render_size or (width, height)
         self._period = 1.0 / fps
-        self._depth = depth
-        self._realtime = realtime
+        self._depth, self._realtime = depth, realtime
+        self._latency = latency
+        self._noise = noise or NoiseModel()
+        self._render_period = 1.0 / max_render_hz
+        cam_id = world.model.camera(camera).id
+        self.intrinsics: Intrinsics = pinhole(width, height, float(world.model.cam_fovy[cam_id]))
+        self._slots: collections.deque[_Slot] = collections.deque(maxlen=16)
+        self._next_slot = 0
+        self._base_index = 0  # frame indices keep counting across episodes, as a device's do
         self._frame: Frame | None = None
-        self._index = 0
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._ready = threading.Event()
+        self._stop, self._ready = threading.Event(), threading.Event()
         self._thread: threading.Thread | None = None
         self._renderer: mujoco.Renderer | None = None
         self._depth_renderer: mujoco.Renderer | None = None
         self._shadow = mujoco.MjData(world.model)
+        self._salt = zlib.crc32(camera.encode())
+        world.add_post_step(self._capture)
         world.add_reset_hook(self._reset)
+        self._reset()
 
     @property
     def name(self) -> str:
         return self._camera
 
+    # --- capture (after each physics step, world lock held) ---------------------------
+
+    def _capture(self, model: object, data: object) -> None:
+        w = self._world
+        if w.time + 1e-9 >= self._next_slot * self._period:
+            self._slots.append(_Slot(self._base_index + self._next_slot, self._next_slot, w.time,
+                                     w.data.qpos.copy(), w.data.qvel.copy()))
+            self._next_slot += 1
+
     def _reset(self) -> None:
+        """New episode: time restarts at 0; the reset state is slot 0."""
         with self._lock:
             self._frame = None
+            self._base_index += self._next_slot
+            self._slots.clear()
+            self._next_slot = 0
+        with self._world.lock:
+            self._capture(None, None)
+
+    def _newest_available(self) -> _Slot | None:
+        now = self._world.time
+        with self._world.lock:
+            for slot in reversed(self._slots):
+                if slot.time + self._latency <= now + 1e-9:
+                    return slot
+        return None
+
+    # --- Camera protocol ----------------------------------------------------------
 
     def start(self) -> None:
         """Real time: start the render thread and wait until its renderer is up.
@@ -81,17 +149,18 @@ class MujocoCamera:
         self._close_renderers()
 
     async def latest(self, max_age: float) -> Frame:
-        now = self._world.time
+        """The newest frame; `StaleFrameError` if none, or if it was captured over `max_age` ago."""
         if not self._realtime:
+            slot = self._newest_available()
             with self._lock:
-                due = self._frame is None or now - self._frame.timestamp >= self._period - 1e-9
-            if due:
-                self._store(self._render_now())
+                cached = self._frame
+            if slot is not None and (cached is None or cached.index != slot.index):
+                self._store(self._render(slot))
         with self._lock:
             frame = self._frame
         if frame is None:
             raise StaleFrameError(self._camera, float("inf"), max_age)
-        age = now - frame.timestamp
+        age = self._world.time - frame.timestamp
         if age > max_age:
             raise StaleFrameError(self._camera, age, max_age)
         return frame
@@ -100,7 +169,7 @@ class MujocoCamera:
 
     def _ensure_renderers(self) -> None:
         if self._renderer is None:
-            h, w = self._size
+            w, h = self._render_wh
             self._renderer = mujoco.Renderer(self._world.model, h, w)
             if self._depth:
                 self._depth_renderer = mujoco.Renderer(self._world.model, h, w)
@@ -112,28 +181,27 @@ class MujocoCamera:
                 r.close()
         self._renderer = self._depth_renderer = None
 
-    def _render_now(self) -> Frame:
-        snap = self._world.snapshot()
-        return self._render(snap.time, snap.qpos, snap.qvel)
-
-    def _render(self, t: float, qpos: np.ndarray, qvel: np.ndarray) -> Frame:
+    def _render(self, slot: _Slot) -> Frame:
         self._ensure_renderers()
         assert self._renderer is not None
         m, d = self._world.model, self._shadow
-        d.qpos[:] = qpos
-        d.qvel[:] = qvel
-        d.time = t
+        d.qpos[:], d.qvel[:], d.time = slot.qpos, slot.qvel, slot.time
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
         self._renderer.update_scene(d, self._camera)
-        rgb = self._renderer.render().copy()
-        depth = None
+        w, h = self._out
+        rgb = resize_rgb(self._renderer.render(), w, h)
+        depth_m = None
         if self._depth_renderer is not None:
             self._depth_renderer.update_scene(d, self._camera)
-            depth = to_z16(self._depth_renderer.render())
-        self._index += 1
+            depth_m = resize_depth(self._depth_renderer.render(), w, h)
+        if self._noise.active:
+            rng = np.random.default_rng([self._world.seed or 0, self._salt, slot.k])
+            rgb, depth = apply_noise(rgb, depth_m, self._noise, rng)
+        else:
+            rgb, depth = rgb.copy(), None if depth_m is None else to_z16(depth_m)
         return Frame(camera=self._camera, rgb=rgb, depth=depth, depth_scale=DEPTH_SCALE,
-                     timestamp=t, index=self._index)
+                     timestamp=slot.time, index=slot.index, intrinsics=self.intrinsics)
 
     def _store(self, frame: Frame) -> None:
         with self._lock:
@@ -142,17 +210,15 @@ class MujocoCamera:
     def _run(self) -> None:
         _lower_priority()  # physics and the control loop come first (FACTS.md: render niceness)
         self._ensure_renderers()
-        self._store(self._render_now())
         self._ready.set()
-        next_t = time.perf_counter()
         while not self._stop.is_set():
-            self._store(self._render_now())
-            next_t += self._period
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                self._stop.wait(delay)
-            else:
-                next_t = time.perf_counter()  # fell behind: drop frames rather than burst
+            t0 = time.perf_counter()
+            slot = self._newest_available()
+            with self._lock:
+                done = self._frame is not None and slot is not None and self._frame.index == slot.index
+            if slot is not None and not done:
+                self._store(self._render(slot))
+            self._stop.wait(max(0.002, self._render_period - (time.perf_counter() - t0)))
         self._close_renderers()
 
 
@@ -160,10 +226,3 @@ def _lower_priority() -> None:
     """Nice this thread (Linux: per thread); EGL's worker threads made from it inherit it."""
     with contextlib.suppress(AttributeError, OSError):
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
-
-
-def to_z16(depth_m: np.ndarray) -> np.ndarray:
-    """Metres to L515 Z16 counts; 0 marks no return (too close or beyond range)."""
-    counts = np.round(depth_m / DEPTH_SCALE)
-    valid = (depth_m >= MIN_RANGE) & (counts <= np.iinfo(np.uint16).max)
-    return np.where(valid, counts, 0).astype(np.uint16)

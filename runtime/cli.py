@@ -89,9 +89,10 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
     if args.record is not None:
         from vlaconf.runtime.recorder import EpisodeRecorder
 
-        cams = {c.name: (task.cameras.scene.height, task.cameras.scene.width)
-                if c.name == "scene" else (task.cameras.wrist.height, task.cameras.wrist.width)
-                for c in stack.cameras}
+        # Video is recorded at the render size: the stream's upscale adds no information.
+        sizes = {"scene": (task.cameras.scene.render_height, task.cameras.scene.render_width),
+                 "wrist": (task.cameras.wrist.render_height, task.cameras.wrist.render_width)}
+        cams = {c.name: sizes[c.name] for c in stack.cameras}
         sinks.append(EpisodeRecorder.open(args.record, cameras=cams, loop=loop_cfg,
                                           robot=robot.name))
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,

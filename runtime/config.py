@@ -18,9 +18,10 @@ class LoopConfig(StrictModel):
     # Lockstep only: the chunk requested at step t is installed at step t + this, whatever the
     # wall-clock latency, so lockstep runs are deterministic.
     lockstep_inference_steps: Annotated[int, Field(ge=0, le=64)] = 2
-    # Oldest camera frame the policy may see [s]. 0.2 s = one period of the 10 fps sim camera
-    # plus its render time; on hardware (L515 at 30 fps) 0.07 s, two frames.
-    max_frame_age_s: Annotated[float, Field(gt=0, le=2.0)] = 0.2
+    # Oldest camera frame the policy may see [s], from its capture time. In real-time sim the
+    # render thread renders at most 10 frames/s (CPU rendering), so a frame can be 35 ms
+    # latency + 100 ms + its render time old: 0.25 s. On hardware (L515, 30 fps) use 0.1.
+    max_frame_age_s: Annotated[float, Field(gt=0, le=2.0)] = 0.25
     # Consecutive stale-frame or starved time after which the episode is aborted [s].
     abort_after_s: Annotated[float, Field(gt=0, le=60)] = 2.0
     # The arm driver holds when no target arrives for this long [s] (3 cycles at 15 Hz).

@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from vlaconf.runtime.config import LoopConfig
@@ -19,23 +20,31 @@ from vlaconf.runtime.dataset_writer import DatasetWriter
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
 
 
+def _fit(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    if rgb.shape[:2] == hw:
+        return rgb
+    out: np.ndarray = cv2.resize(rgb, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+    return out
+
+
 def video_key(camera: str) -> str:
     return f"observation.images.{camera}"
 
 
 class EpisodeRecorder:
-    def __init__(self, writer: DatasetWriter, cameras: tuple[str, ...]):
+    def __init__(self, writer: DatasetWriter, cameras: dict[str, tuple[int, int]]):
         self.writer = writer
-        self._cameras = cameras
+        self._cameras = cameras  # name -> recorded (height, width)
 
     @classmethod
     def open(cls, root: Path, *, cameras: dict[str, tuple[int, int]], loop: LoopConfig,
              robot: str, schema: StepSchema | None = None) -> EpisodeRecorder:
-        """cameras: name -> (height, width) [px] of the frames the loop reads."""
+        """cameras: name -> (height, width) [px] of the recorded video; frames of another
+        size are resized (area filter) before encoding."""
         keys = [VideoKey(name=video_key(n), height=h, width=w) for n, (h, w) in cameras.items()]
         writer = DatasetWriter(root, schema=schema or base_schema(), fps=round(loop.control_hz),
                                robot_type=robot, video_keys=keys)
-        return cls(writer, tuple(cameras))
+        return cls(writer, dict(cameras))
 
     def start_episode(self, spec: EpisodeSpec) -> None:
         self.writer.start_episode(task=spec.task, instruction=spec.instruction, seed=spec.seed,
@@ -57,7 +66,8 @@ class EpisodeRecorder:
             "starved": record.starved,
             "intervention": cmd.source == "teleop",
         }
-        frames = {video_key(c): obs.images[c] for c in self._cameras if c in obs.images}
+        frames = {video_key(c): _fit(obs.images[c], hw) for c, hw in self._cameras.items()
+                  if c in obs.images}
         self.writer.add_step(row, frames if len(frames) == len(self._cameras) else None)
 
     def end_episode(self, result: EpisodeResult) -> None:

@@ -20,8 +20,9 @@ from vlaconf.policies.base import Policy
 from vlaconf.policies.experts import build_expert
 from vlaconf.runtime.clock import Clock, LockstepClock, RealtimeClock
 from vlaconf.runtime.config import LoopConfig
+from vlaconf.sim.l515_model import NoiseModel
 from vlaconf.sim.scene import SCENE_CAMERA, WRIST_CAMERA
-from vlaconf.sim.task_config import TaskConfig
+from vlaconf.sim.task_config import CameraConfig, TaskConfig, WristCameraConfig
 from vlaconf.sim.world import RealtimeRunner, SimWorld
 
 POLICIES = ("scripted",)
@@ -76,14 +77,11 @@ def build_sim_stack(robot: RobotDescription, task: TaskConfig, loop: LoopConfig,
     gripper = MujocoGripper(world, max_width=robot.gripper_max_width,
                             max_speed=robot.gripper_max_speed)
     cameras: list[Camera] = []
-    s = task.cameras.scene
-    if s.enabled:
-        cameras.append(MujocoCamera(world, SCENE_CAMERA, width=s.width, height=s.height,
-                                    fps=s.fps, depth=s.depth, realtime=realtime))
-    wr = task.cameras.wrist
-    if wr.enabled:
-        cameras.append(MujocoCamera(world, WRIST_CAMERA, width=wr.width, height=wr.height,
-                                    fps=wr.fps, depth=wr.depth, realtime=realtime))
+    configs: tuple[tuple[str, CameraConfig | WristCameraConfig], ...] = (
+        (SCENE_CAMERA, task.cameras.scene), (WRIST_CAMERA, task.cameras.wrist))
+    for name, cfg in configs:
+        if cfg.enabled:
+            cameras.append(_camera(world, name, cfg, realtime))
     runner = RealtimeRunner(world) if realtime else None
     clock: Clock
     if realtime:
@@ -94,6 +92,17 @@ def build_sim_stack(robot: RobotDescription, task: TaskConfig, loop: LoopConfig,
         cam.start()
     return SimStack(world=world, arm=arm, gripper=gripper, cameras=cameras, clock=clock,
                     env=SimEnvironment(world, runner))
+
+
+def _camera(world: SimWorld, name: str, cam: CameraConfig | WristCameraConfig,
+            realtime: bool) -> MujocoCamera:
+    n = cam.noise
+    return MujocoCamera(world, name, width=cam.width, height=cam.height, fps=cam.fps,
+                        depth=cam.depth, realtime=realtime,
+                        render_size=(cam.render_width, cam.render_height),
+                        latency=cam.latency_s, max_render_hz=cam.max_render_hz,
+                        noise=NoiseModel(rgb_std=n.rgb_std, depth_std_m=n.depth_std_m,
+                                         depth_std_rel=n.depth_std_rel, dropout=n.dropout))
 
 
 def build_policy(name: str, stack: SimStack, robot: RobotDescription) -> Policy:

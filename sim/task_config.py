@@ -59,6 +59,16 @@ class CupConfig(StrictModel):
         return self
 
 
+class SensorNoiseConfig(StrictModel):
+    """The simulated L515's noise (sim/l515_model.py). Defaults follow its datasheet:
+    depth precision about 2.5 mm (1 sigma) at 1 m, a few missing returns."""
+
+    rgb_std: Annotated[float, Field(ge=0, le=50)] = 2.0  # [counts of 255]
+    depth_std_m: Annotated[float, Field(ge=0, le=0.05)] = 0.001  # [m]
+    depth_std_rel: Annotated[float, Field(ge=0, le=0.05)] = 0.0015  # [m per m of range]
+    dropout: Annotated[float, Field(ge=0, le=0.5)] = 0.005  # fraction of depth pixels
+
+
 class CameraConfig(StrictModel):
     """A camera looking from `pos` at `lookat`; vertical field of view in deg."""
 
@@ -67,11 +77,20 @@ class CameraConfig(StrictModel):
     lookat: Vec3
     # The L515's colour stream has a 70 x 43 deg field of view.
     fovy_deg: Annotated[float, Field(gt=5, lt=150)] = 43.0
-    # Internal render size [px]; the policy resizes what it needs.
-    width: Annotated[int, Field(ge=16, le=1920)] = 320
-    height: Annotated[int, Field(ge=16, le=1080)] = 180
+    # Stream size [px]: the L515's colour default; depth is aligned to it.
+    width: Annotated[int, Field(ge=16, le=1920)] = 1280
+    height: Annotated[int, Field(ge=16, le=1080)] = 720
+    # Internal render size [px], resized to the stream size. CPU rendering (llvmpipe) costs
+    # about 30-40 ms per RGB-D frame at 320 x 180, several times that at full size.
+    render_width: Annotated[int, Field(ge=16, le=1920)] = 320
+    render_height: Annotated[int, Field(ge=16, le=1080)] = 180
     depth: bool = True
+    # Capture cadence [Hz] (L515: 30) and capture-to-availability latency [s].
     fps: Annotated[float, Field(gt=0, le=120)] = 30.0
+    latency_s: Annotated[float, Field(ge=0, le=1.0)] = 0.035
+    noise: SensorNoiseConfig = SensorNoiseConfig()
+    # Real time only: how often the render thread may render (the rest are dropped frames).
+    max_render_hz: Annotated[float, Field(gt=0, le=120)] = 10.0
 
 
 class WristCameraConfig(StrictModel):
@@ -79,8 +98,13 @@ class WristCameraConfig(StrictModel):
     fovy_deg: Annotated[float, Field(gt=5, lt=150)] = 70.0
     width: Annotated[int, Field(ge=16, le=1920)] = 160
     height: Annotated[int, Field(ge=16, le=1080)] = 120
+    render_width: Annotated[int, Field(ge=16, le=1920)] = 160
+    render_height: Annotated[int, Field(ge=16, le=1080)] = 120
     depth: bool = False
     fps: Annotated[float, Field(gt=0, le=120)] = 30.0
+    latency_s: Annotated[float, Field(ge=0, le=1.0)] = 0.035
+    noise: SensorNoiseConfig = SensorNoiseConfig()
+    max_render_hz: Annotated[float, Field(gt=0, le=120)] = 10.0
 
 
 class CamerasConfig(StrictModel):

@@ -51,6 +51,7 @@ class SimWorld:
         self.task.bind(self.model, self.handles)
         self.lock = threading.RLock()
         self._pre_step: list[StepCallback] = []
+        self._post_step: list[StepCallback] = []
         self._reset_hooks: list[Callable[[], None]] = []
         m = self.model
         self.arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in arm.joints])
@@ -71,6 +72,10 @@ class SimWorld:
 
     def add_pre_step(self, callback: StepCallback) -> None:
         self._pre_step.append(callback)
+
+    def add_post_step(self, callback: StepCallback) -> None:
+        """Called after each physics step (sensors sample the new state here)."""
+        self._post_step.append(callback)
 
     def add_reset_hook(self, hook: Callable[[], None]) -> None:
         """Called after every `reset`, so drivers drop state from the previous episode."""
@@ -111,6 +116,8 @@ class SimWorld:
                 for cb in self._pre_step:
                     cb(self.model, self.data)
                 mujoco.mj_step(self.model, self.data)
+                for cb in self._post_step:
+                    cb(self.model, self.data)
 
     def advance(self, duration: float) -> None:
         """Lockstep: advance simulation time by `duration` [s] (rounded to physics steps)."""

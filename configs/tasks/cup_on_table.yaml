@@ -28,16 +28,19 @@ cup:
     - [0.90, 0.90, 0.92, 1.0]
 cameras:
   # Where a lab puts the L515: on a tripod across the table, looking back at the robot.
-  # The real L515 streams 30 fps; CPU rendering costs about 40 ms per RGB-D frame here
-  # (llvmpipe), so the sim camera runs at 10 fps to leave the cores to physics and the loop.
+  # The stream is the L515's (1280 x 720 colour at 30 fps, depth aligned, ~35 ms latency);
+  # it is rendered at 320 x 180 and resized, because CPU rendering costs 30-40 ms a frame.
   scene:
     pos: [1.35, 0.0, 0.65]
     lookat: [0.45, 0.0, 0.05]
     fovy_deg: 43.0
-    width: 320
-    height: 180
+    width: 1280
+    height: 720
+    render_width: 320
+    render_height: 180
     depth: true
-    fps: 10.0
+    fps: 30.0
+    latency_s: 0.035
   wrist:
     enabled: false
 success:

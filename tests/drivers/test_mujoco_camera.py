@@ -136,8 +136,9 @@ def test_stale_frame_raises(slow_camera: MujocoCamera, world: SimWorld) -> None:
 def test_reset_drops_old_frame(slow_camera: MujocoCamera, world: SimWorld) -> None:
     world.reset(0)
     world.advance(0.6)
-    f_old = latest(slow_camera, 0.07)
-    world.reset(1)  # time back to 0: the old frame (t = 0.6) must not be served
+    f_old = latest(slow_camera, 0.2)  # captured on the 2 fps grid at t = 0.5
+    assert f_old.timestamp == pytest.approx(0.5)
+    world.reset(1)  # time back to 0: the old frame (t = 0.5) must not be served
     f_new = latest(slow_camera, 0.07)
     assert f_new.index > f_old.index and f_new.timestamp == 0.0
 
