@@ -1,0 +1,176 @@
+"""The arm's collision model for the safety filter: Pinocchio kinematics + coal convex hulls.
+
+`ArmGeometry(description, disabled)` builds the arm from the robot's URDF with the
+fingers locked fully open (the widest the hand gets, so the check is conservative),
+replaces every collision mesh by its convex hull (coal GJK on hulls: about 0.2 µs a
+pair, against 15 µs for BVH mesh traversal; a hull contains its mesh, so a hull check
+never misses a mesh contact), enables every pair of geometries on different bodies
+and removes the disabled pairs (the Panda's SRDF, or the FR3 file made by
+`gen_disabled_pairs`).
+
+The workspace box and the table plane are coal halfspaces fixed to the world and
+paired with every moving link's hull, so the same call checks them (world frame [m]).
+The base link (fixed to the world) is not paired: it cannot move and stands on the table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import coal
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+import yaml
+
+from vlaconf.configs.loader import ConfigError
+from vlaconf.drivers.description import RobotDescription
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class DisabledPairs:
+    """Link-name pairs never checked for self-collision; `srdf` instead names an SRDF file."""
+
+    pairs: frozenset[frozenset[str]]
+    srdf: Path | None = None
+
+
+def load_disabled_pairs(spec: str, robot: RobotDescription, config_dir: Path) -> DisabledPairs:
+    """`"srdf"`: the robot's SRDF; otherwise a YAML file (relative to `config_dir`)."""
+    if spec == "srdf":
+        if robot.srdf is None:
+            raise ConfigError(robot.config_path, "model.srdf", "the supervisor needs an SRDF for this robot")
+        return DisabledPairs(pairs=frozenset(), srdf=robot.srdf)
+    path = (config_dir / spec).resolve()
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(path, "", f"cannot read disabled pairs: {exc}") from exc
+    if not isinstance(data, dict) or data.get("robot") != robot.name:
+        raise ConfigError(path, "robot", f"expected a mapping for robot {robot.name!r}")
+    pairs = data.get("disabled")
+    if not isinstance(pairs, list) or not all(isinstance(p, dict) and "links" in p for p in pairs):
+        raise ConfigError(path, "disabled", "expected a list of {links: [a, b], reason: ...}")
+    return DisabledPairs(pairs=frozenset(frozenset(p["links"]) for p in pairs))
+
+
+def build_arm_model(robot: RobotDescription) -> tuple[Any, Any]:
+    """(model, geometry model) of the arm, fingers locked open, meshes as convex hulls."""
+    full = pin.buildModelFromUrdf(str(robot.urdf))
+    geom = pin.buildGeomFromUrdf(full, str(robot.urdf), pin.COLLISION,
+                                 package_dirs=[str(robot.package_dir)])
+    keep = set(robot.joints)
+    lock = [i for i in range(1, full.njoints) if full.names[i] not in keep]
+    q_ref = pin.neutral(full)
+    for i in lock:  # finger joints: half the stroke each, fully open
+        q_ref[full.joints[i].idx_q] = robot.gripper_max_width / 2
+    model, gmodel = pin.buildReducedModel(full, geom, lock, q_ref) if lock else (full, geom)
+    for obj in gmodel.geometryObjects:
+        shape = obj.geometry
+        if isinstance(shape, coal.BVHModelBase):
+            shape.buildConvexRepresentation(False)
+            obj.geometry = shape.convex
+    return model, gmodel
+
+
+def geometry_link(model: Any, gmodel: Any, index: int) -> str:
+    """Name of the body frame a geometry object hangs on (the SRDF's link name)."""
+    return str(model.frames[gmodel.geometryObjects[index].parentFrame].name)
+
+
+def enable_pairs(model: Any, gmodel: Any, disabled: DisabledPairs) -> None:
+    """Every pair on different links, minus the disabled ones."""
+    gmodel.removeAllCollisionPairs()
+    n = len(gmodel.geometryObjects)
+    for a in range(n):
+        for b in range(a + 1, n):
+            la, lb = geometry_link(model, gmodel, a), geometry_link(model, gmodel, b)
+            same_joint = gmodel.geometryObjects[a].parentJoint == gmodel.geometryObjects[b].parentJoint
+            if la == lb or same_joint or frozenset((la, lb)) in disabled.pairs:
+                continue  # rigidly attached geometries never move relative to each other
+            gmodel.addCollisionPair(pin.CollisionPair(a, b))
+    if disabled.srdf is not None:
+        pin.removeCollisionPairs(model, gmodel, str(disabled.srdf))
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """The workspace box and the table plane, world frame [m]. A link touching `floor_z` or a
+    box wall is in contact (the margin is already in `floor_z`)."""
+
+    box_min: tuple[float, float, float]
+    box_max: tuple[float, float, float]
+    floor_z: float
+
+    def halfspaces(self) -> list[tuple[str, str, FloatArray, float]]:
+        """(kind, name, n, d): coal's halfspace n.x <= d is the forbidden side."""
+        out: list[tuple[str, str, FloatArray, float]] = [("table", "table", np.array([0.0, 0.0, 1.0]),
+                                                          self.floor_z)]
+        for k, axis in enumerate("xyz"):
+            n = np.zeros(3)
+            n[k] = -1.0
+            out.append(("workspace", f"workspace_{axis}_max", n, -self.box_max[k]))
+            n = np.zeros(3)
+            n[k] = 1.0
+            out.append(("workspace", f"workspace_{axis}_min", n, self.box_min[k]))
+        return out
+
+
+class ArmGeometry:
+    """Self-collision, workspace-box and table contacts of the arm's hulls, one configuration at a time.
+
+    The table plane and the six box walls are halfspaces fixed to the world, paired with
+    every moving link, so one `computeCollisions` call (C++) checks all three rules.
+    """
+
+    def __init__(self, robot: RobotDescription, disabled: DisabledPairs, bounds: Bounds | None = None):
+        self.model, self.gmodel = build_arm_model(robot)
+        enable_pairs(self.model, self.gmodel, disabled)
+        self._kind: dict[str, str] = {}
+        if bounds is not None:
+            self._add_bounds(bounds)
+        self.data = self.model.createData()
+        self.gdata = pin.GeometryData(self.gmodel)
+        self.tcp_frame = self.model.getFrameId(robot.tcp_frame)
+        objs = self.gmodel.geometryObjects
+        self.pair_names = [
+            (self._label(p.first), self._label(p.second)) for p in self.gmodel.collisionPairs
+        ]
+        self.pair_kinds = [self._kind.get(objs[p.second].name, "self_collision")
+                           for p in self.gmodel.collisionPairs]
+
+    def _label(self, index: int) -> str:
+        name = str(self.gmodel.geometryObjects[index].name)
+        return name if name in self._kind else geometry_link(self.model, self.gmodel, index)
+
+    def _add_bounds(self, bounds: Bounds) -> None:
+        moving = [i for i, o in enumerate(self.gmodel.geometryObjects) if o.parentJoint != 0]
+        for kind, name, n, d in bounds.halfspaces():
+            obj = pin.GeometryObject(name, 0, 0, pin.SE3.Identity(), coal.Halfspace(n, d))
+            idx = self.gmodel.addGeometryObject(obj)
+            self._kind[name] = kind
+            for i in moving:  # the base link stands on the table and cannot move: never paired
+                self.gmodel.addCollisionPair(pin.CollisionPair(i, idx))
+
+    @property
+    def n_pairs(self) -> int:
+        return len(self.gmodel.collisionPairs)
+
+    def first_contact(self, q: FloatArray) -> tuple[str, str, str] | None:
+        """(rule, a, b) of the first contact at q: rule is self_collision, table or workspace."""
+        if not pin.computeCollisions(self.model, self.data, self.gmodel, self.gdata, q, True):
+            return None
+        for k, res in enumerate(self.gdata.collisionResults):
+            if res.isCollision():
+                a, b = self.pair_names[k]
+                return self.pair_kinds[k], a, b
+        return None  # pragma: no cover - computeCollisions said one collides
+
+    def manipulability(self, q: FloatArray) -> float:
+        """Yoshikawa's sqrt(det(J J^T)) of the TCP frame's 6x7 Jacobian (world-aligned) at q."""
+        jac = pin.computeFrameJacobian(self.model, self.data, q, self.tcp_frame, pin.LOCAL_WORLD_ALIGNED)
+        return float(np.sqrt(max(np.linalg.det(jac @ jac.T), 0.0)))
