@@ -34,6 +34,10 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--task", required=True,
                    help="task name (configs/tasks/<name>.yaml) or path to a task YAML")
+    p.add_argument("--suite", default=None,
+                   help="shifted suite of the task (configs/suites/<task>/<suite>.yaml): "
+                        "camera_pose, lighting, background, robot_init, layout, sensor_noise, "
+                        "unseen_colors, paraphrase (default: standard)")
     p.add_argument("--episodes", type=int, default=3, help="number of episodes (default 3)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the first episode; episode i uses seed+i (default 0)")
@@ -81,7 +85,7 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, float]:
 
 async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]:
     robot = load_robot(args.robot_config)
-    task = load_task(args.task)
+    task = load_task(args.task, args.suite)
     loop_cfg = load_loop_config(args.loop_config)
     stack = build_sim_stack(robot, task, loop_cfg, realtime=args.realtime)
     policy = build_policy(args.policy, stack, robot)
@@ -101,8 +105,9 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
     results: list[EpisodeResult] = []
     try:
         for i in range(args.episodes):
-            spec = EpisodeSpec(index=i, seed=args.seed + i, task=task.name,
-                               instruction=task.instruction, start_pose=robot.home,
+            seed = args.seed + i
+            spec = EpisodeSpec(index=i, seed=seed, task=task.name,
+                               instruction=task.instruction_for(seed), start_pose=robot.home,
                                time_limit_s=task.time_limit_s)
             result = await loop.run_episode(spec)
             results.append(result)

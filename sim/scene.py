@@ -37,7 +37,7 @@ SCENE_CAMERA = "scene"
 WRIST_CAMERA = "wrist"
 
 
-def _look_at_xyaxes(pos: list[float], lookat: list[float]) -> list[float]:
+def look_at_xyaxes(pos: list[float], lookat: list[float]) -> list[float]:
     """MuJoCo `xyaxes` for a camera at `pos` looking at `lookat`, image up towards +z."""
     forward = np.asarray(lookat, dtype=float) - np.asarray(pos, dtype=float)
     forward /= np.linalg.norm(forward)
@@ -123,16 +123,27 @@ def _add_environment(spec: mujoco.MjSpec, task: BaseTaskConfig) -> None:
     spec.visual.global_.offheight = 1080
     spec.visual.quality.shadowsize = 0  # shadows cost 5x per frame on llvmpipe (FACTS.md)
     spec.visual.map.znear = 0.01
+    li = task.lighting
     world.add_light(name="key", pos=[0.8, -0.6, 2.0], dir=[-0.3, 0.3, -1.0],
-                    diffuse=[0.7, 0.7, 0.7], castshadow=False)
+                    diffuse=[li.key_diffuse] * 3, castshadow=False)
     world.add_light(name="fill", pos=[-0.5, 0.8, 2.0], dir=[0.3, -0.3, -1.0],
-                    diffuse=[0.35, 0.35, 0.35], castshadow=False)
+                    diffuse=[li.fill_diffuse] * 3, castshadow=False)
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1],
                    pos=[0, 0, -0.76], rgba=[0.35, 0.36, 0.38, 1])
     t = task.table
-    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX,
-                   size=[t.half_size[0], t.half_size[1], 0.02],
-                   pos=[t.center[0], t.center[1], -0.02], rgba=t.rgba, friction=[0.8, 0.01, 0.001])
+    table = world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX,
+                           size=[t.half_size[0], t.half_size[1], 0.02],
+                           pos=[t.center[0], t.center[1], -0.02], rgba=t.rgba,
+                           friction=[0.8, 0.01, 0.001])
+    if t.checker:
+        # A checker pattern shifts the table's texture (suite "background"); tinted per episode.
+        spec.add_texture(name="table_checker", type=mujoco.mjtTexture.mjTEXTURE_2D,
+                         builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256, height=256,
+                         rgb1=[0.9, 0.9, 0.9], rgb2=[0.45, 0.45, 0.45])
+        mat = spec.add_material(name="table_mat", rgba=t.rgba, texrepeat=[8, 8])
+        mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "table_checker"
+        table.material = "table_mat"
+        table.rgba = [0.5, 0.5, 0.5, 1]  # MuJoCo's default: any other value overrides the material
 
 
 def _add_cameras(spec: mujoco.MjSpec, cams: CamerasConfig, arm: ArmAsset) -> tuple[str, ...]:
@@ -140,7 +151,7 @@ def _add_cameras(spec: mujoco.MjSpec, cams: CamerasConfig, arm: ArmAsset) -> tup
     s = cams.scene
     if s.enabled:
         spec.worldbody.add_camera(name=SCENE_CAMERA, pos=s.pos, fovy=s.fovy_deg,
-                                  xyaxes=_look_at_xyaxes(s.pos, s.lookat))
+                                  xyaxes=look_at_xyaxes(s.pos, s.lookat))
         names.append(SCENE_CAMERA)
     w = cams.wrist
     if w.enabled:

@@ -31,6 +31,26 @@ class TableConfig(StrictModel):
     half_size: Vec2 = [0.75, 0.8]
     center: Vec2 = [0.35, 0.0]
     rgba: Rgba = [0.62, 0.55, 0.45, 1.0]
+    # Per-episode appearance (shifted suites): the table and floor colours are drawn from
+    # these lists when given; a checker texture on the table when `checker` is set.
+    colors: list[Rgba] = []
+    floor_colors: list[Rgba] = []
+    checker: bool = False
+
+
+class LightingConfig(StrictModel):
+    """Two directional lights (key, fill). Per episode their brightness is scaled by a factor
+    drawn from `scale_range` and their directions tilted by up to `tilt` [rad]."""
+
+    key_diffuse: Annotated[float, Field(ge=0, le=2)] = 0.7
+    fill_diffuse: Annotated[float, Field(ge=0, le=2)] = 0.35
+    scale_range: Range = [1.0, 1.0]
+    tilt: Annotated[float, Field(ge=0, le=1.2)] = 0.0
+
+    @model_validator(mode="after")
+    def _range(self) -> LightingConfig:
+        _check_range("scale_range", self.scale_range)
+        return self
 
 
 class RegionConfig(StrictModel):
@@ -91,6 +111,10 @@ class CameraConfig(StrictModel):
     noise: SensorNoiseConfig = SensorNoiseConfig()
     # Real time only: how often the render thread may render (the rest are dropped frames).
     max_render_hz: Annotated[float, Field(gt=0, le=120)] = 10.0
+    # Per-episode camera pose shift (shifted suites): position and look-at point moved by up
+    # to these distances [m], uniformly per axis, seeded by the episode.
+    pos_jitter: Annotated[float, Field(ge=0, le=0.5)] = 0.0
+    lookat_jitter: Annotated[float, Field(ge=0, le=0.5)] = 0.0
 
 
 class WristCameraConfig(StrictModel):
@@ -136,8 +160,24 @@ class BaseTaskConfig(StrictModel):
     # Joint noise added to the robot's start pose per episode [rad, uniform +-].
     start_pose_noise: Annotated[float, Field(ge=0, le=0.3)] = 0.0
     table: TableConfig = TableConfig()
+    lighting: LightingConfig = LightingConfig()
     cameras: CamerasConfig
     physics: PhysicsConfig = PhysicsConfig()
+    # "canonical": every episode gets `instruction`; "paraphrase": a paraphrase chosen by the
+    # episode's seed (the instruction-shift suite).
+    instruction_mode: Literal["canonical", "paraphrase"] = "canonical"
+
+    @model_validator(mode="after")
+    def _paraphrases_for_mode(self) -> BaseTaskConfig:
+        if self.instruction_mode == "paraphrase" and not self.paraphrases:
+            raise ValueError("instruction_mode 'paraphrase' needs a non-empty paraphrases list")
+        return self
+
+    def instruction_for(self, seed: int) -> str:
+        """The episode's instruction."""
+        if self.instruction_mode == "paraphrase":
+            return self.paraphrases[seed % len(self.paraphrases)]
+        return self.instruction
 
 
 class CupSuccessConfig(StrictModel):
@@ -160,11 +200,12 @@ class CupOnTableConfig(BaseTaskConfig):
 TaskConfig = BaseTaskConfig
 
 
-def load_task(name_or_path: str | Path) -> BaseTaskConfig:
-    """Load a shipped task by name or a task YAML by path, validated as its task's model."""
+def load_task(name_or_path: str | Path, suite: str | None = None) -> BaseTaskConfig:
+    """Load a shipped task by name or a task YAML by path, validated as its task's model,
+    optionally with a shifted suite (configs/suites/<task>/<suite>.yaml) applied."""
     from vlaconf.sim.tasks import load_task_config
 
     path = Path(name_or_path)
     if path.suffix not in (".yaml", ".yml"):
         path = builtin_path("tasks", str(name_or_path))
-    return load_task_config(path)
+    return load_task_config(path, suite)

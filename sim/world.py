@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from vlaconf.sim.appearance import Appearance
 from vlaconf.sim.assets import ArmAsset
 from vlaconf.sim.scene import build_scene
 from vlaconf.sim.task_base import TaskStatus
@@ -49,6 +50,7 @@ class SimWorld:
         self.arm = arm
         self.task_config = task
         self.task.bind(self.model, self.handles)
+        self.appearance = Appearance(self.model, task)
         self.lock = threading.RLock()
         self._pre_step: list[StepCallback] = []
         self._post_step: list[StepCallback] = []
@@ -99,6 +101,7 @@ class SimWorld:
                 self.data.qpos[self.model.jnt_qposadr[j]] = opening
             self.data.ctrl[self.gripper_act] = opening
             self.task.randomize(self.data, rng)
+            self.appearance.apply(seed)
             mujoco.mj_forward(self.model, self.data)
             self.seed = seed
         for hook in self._reset_hooks:
