@@ -2,6 +2,8 @@
 
     python bench/safety.py --robot fr3 --steps 3000
 
+Also plans Ruckig transitions from moving states (`transition_plan_*`).
+
 Streams a smooth target trajectory around the home pose (every check passes: the
 common case, all rules and all `swept_points` configurations evaluated) through
 `SafetyFilter.check` and prints the wall-clock percentiles [µs] of one check.
@@ -18,6 +20,7 @@ import numpy as np
 from vlaconf.drivers.description import load_robot
 from vlaconf.supervisor.config import load_supervisor_config
 from vlaconf.supervisor.safety import SafetyFilter
+from vlaconf.supervisor.transitions import TransitionPlanner
 
 
 def main() -> None:
@@ -45,6 +48,25 @@ def main() -> None:
           f"actions={sorted(actions)}")
     print(f"safety_check_p50_us={p50:.1f}")
     print(f"safety_check_p99_us={p99:.1f}")
+    bench_transitions(robot, args.steps)
+
+
+def bench_transitions(robot, n: int) -> None:
+    """Plan a policy -> teleop transition from a moving state to a target within 0.8 rad."""
+    planner = TransitionPlanner(robot.limits, load_supervisor_config().transitions.dynamics_factor)
+    rng = np.random.default_rng(0)
+    lim = planner.limits
+    times = np.empty(n)
+    for k in range(n):
+        q = robot.home + rng.uniform(-0.3, 0.3, 7)
+        dq = rng.uniform(-0.5, 0.5, 7) * lim.dq_max
+        target = np.clip(q + rng.uniform(-0.8, 0.8, 7), lim.q_min, lim.q_max)
+        t0 = time.perf_counter()
+        planner.to_target(q, dq, target, kind="policy_to_teleop")
+        times[k] = time.perf_counter() - t0
+    p50, p99 = np.percentile(times[100:] * 1e6, [50, 99])
+    print(f"transition_plan_p50_us={p50:.1f}")
+    print(f"transition_plan_p99_us={p99:.1f}")
 
 
 if __name__ == "__main__":
