@@ -15,7 +15,6 @@ from typing import Any
 from vlaconf.configs.loader import ConfigError, read_yaml, validate
 from vlaconf.sim.cup_on_table import CupOnTable
 from vlaconf.sim.duck_into_cooker import DuckIntoCooker, DuckIntoCookerConfig
-from vlaconf.sim.duck_into_cooker import DuckIntoCooker, DuckIntoCookerConfig
 from vlaconf.sim.fold_towel import FoldTowel, FoldTowelConfig
 from vlaconf.sim.task_base import Task
 from vlaconf.sim.task_config import BaseTaskConfig, CupOnTableConfig
@@ -34,7 +33,6 @@ def _cup(config: BaseTaskConfig) -> Task:
 
 _REGISTRY: dict[str, TaskEntry] = {
     "cup_on_table": TaskEntry(CupOnTableConfig, _cup),
-    "duck_into_cooker": TaskEntry(DuckIntoCookerConfig, DuckIntoCooker.from_config),
     "duck_into_cooker": TaskEntry(DuckIntoCookerConfig, DuckIntoCooker.from_config),
     "fold_towel": TaskEntry(FoldTowelConfig, FoldTowel.from_config),
 }
