@@ -38,6 +38,7 @@ from vlaconf.sim.l515_model import (
     DEPTH_SCALE,
     MIN_RANGE,
     Intrinsics,
+    NoiseBank,
     NoiseModel,
     apply_noise,
     pinhole,
@@ -89,6 +90,7 @@ class MujocoCamera:
         self._depth_renderer: mujoco.Renderer | None = None
         self._shadow = mujoco.MjData(world.model)
         self._salt = zlib.crc32(camera.encode())
+        self._bank: tuple[tuple[int, int, int], NoiseBank] | None = None
         world.add_post_step(self._capture)
         world.add_reset_hook(self._reset)
         self._reset()
@@ -196,12 +198,22 @@ class MujocoCamera:
             self._depth_renderer.update_scene(d, self._camera)
             depth_m = resize_depth(self._depth_renderer.render(), w, h)
         if self._noise.active:
-            rng = np.random.default_rng([self._world.seed or 0, self._salt, slot.k])
-            rgb, depth = apply_noise(rgb, depth_m, self._noise, rng)
+            rgb, depth = apply_noise(rgb, depth_m, self._noise, self._frame_rng(slot.k),
+                                     self._noise_bank(h, w))
         else:
             rgb, depth = rgb.copy(), None if depth_m is None else to_z16(depth_m)
         return Frame(camera=self._camera, rgb=rgb, depth=depth, depth_scale=DEPTH_SCALE,
                      timestamp=slot.time, index=slot.index, intrinsics=self.intrinsics)
+
+    def _frame_rng(self, k: int) -> np.random.Generator:
+        return np.random.default_rng([self._world.seed or 0, self._salt, k])
+
+    def _noise_bank(self, h: int, w: int) -> NoiseBank:
+        """One bank per episode (seeded like its frames), so an episode replays exactly."""
+        key = (self._world.seed or 0, h, w)
+        if self._bank is None or self._bank[0] != key:
+            self._bank = (key, NoiseBank(h, w, self._frame_rng(-1 % (1 << 32))))
+        return self._bank[1]
 
     def _store(self, frame: Frame) -> None:
         with self._lock:

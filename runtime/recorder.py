@@ -51,13 +51,15 @@ class EpisodeRecorder:
                                   extra={"start_pose": spec.start_pose.tolist(),
                                          "time_limit_s": spec.time_limit_s})
 
-    def step(self, record: StepRecord) -> None:
+    @staticmethod
+    def row(record: StepRecord) -> dict[str, Any]:
+        """The dataset row of one cycle (every non-bookkeeping column of `base_schema`)."""
         obs, cmd = record.obs, record.command
         if cmd.q is not None:
             action = np.concatenate([cmd.q, [np.nan if cmd.gripper is None else cmd.gripper]])
         else:
             action = record.action  # NaN row: nothing new was sent, the arm held
-        row: dict[str, Any] = {
+        return {
             "observation.state": obs.state,
             "action": action.astype(np.float32),
             "elapsed_s": record.t,
@@ -66,9 +68,25 @@ class EpisodeRecorder:
             "starved": record.starved,
             "intervention": cmd.source == "teleop",
         }
-        frames = {video_key(c): _fit(obs.images[c], hw) for c, hw in self._cameras.items()
-                  if c in obs.images}
-        self.writer.add_step(row, frames if len(frames) == len(self._cameras) else None)
+
+    def step(self, record: StepRecord) -> None:
+        frames = {video_key(c): _fit(record.obs.images[c], hw)
+                  for c, hw in self._cameras.items() if c in record.obs.images}
+        self.writer.add_step(self.row(record),
+                             frames if len(frames) == len(self._cameras) else None)
+
+    def write_episode(self, *, task: str, instruction: str, seed: int,
+                      steps: list[tuple[dict[str, Any], dict[str, np.ndarray]]],
+                      success: bool | None, first_success_step: int | None,
+                      extra: dict[str, Any]) -> None:
+        """Write a whole buffered episode: rows and frames (camera name -> (H, W, 3)) per step."""
+        self.writer.start_episode(task=task, instruction=instruction, seed=seed)
+        for row, frames in steps:
+            keyed = {video_key(c): _fit(f, self._cameras[c]) for c, f in frames.items()
+                     if c in self._cameras}
+            self.writer.add_step(row, keyed if len(keyed) == len(self._cameras) else None)
+        self.writer.end_episode(success=success, first_success_step=first_success_step,
+                                extra=extra)
 
     def end_episode(self, result: EpisodeResult) -> None:
         self.writer.end_episode(success=result.success,

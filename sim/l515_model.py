@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -80,19 +81,55 @@ def resize_depth(depth: npt.NDArray[np.floating], width: int, height: int) -> np
     return np.asarray(cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST))
 
 
+BANK_MARGIN = 64  # [px] the bank is this much larger than a frame: offsets pick the window
+
+
+class NoiseBank:
+    """Standard-normal and uniform fields for one frame size, drawn once per episode.
+
+    Each frame takes a window of the bank at offsets drawn from its own seeded stream:
+    every pixel is still N(0, 1) (or U(0, 1)), at a few ms per 1280 x 720 frame instead
+    of the ~150 ms that fresh draws cost on this CPU. Consecutive frames use different
+    windows, so the noise is not frozen on the image.
+    """
+
+    def __init__(self, height: int, width: int, rng: np.random.Generator):
+        shape = (height + BANK_MARGIN, width + BANK_MARGIN)
+        self.size = (height, width)
+        self.rgb = rng.standard_normal((*shape, 3), dtype=np.float32)
+        self.depth = rng.standard_normal(shape, dtype=np.float32)
+        self.uniform = rng.random(shape, dtype=np.float32)
+        self._rgb_counts: tuple[float, npt.NDArray[np.int16]] | None = None
+
+    def rgb_counts(self, std: float) -> npt.NDArray[np.int16]:
+        """The colour field scaled to `std` and rounded to counts (integer adds are cheap)."""
+        if self._rgb_counts is None or self._rgb_counts[0] != std:
+            self._rgb_counts = (std, np.round(self.rgb * np.float32(std)).astype(np.int16))
+        return self._rgb_counts[1]
+
+    def window(self, field: npt.NDArray[Any], rng: np.random.Generator) -> npt.NDArray[Any]:
+        dy, dx = rng.integers(0, BANK_MARGIN, size=2)
+        h, w = self.size
+        return field[dy:dy + h, dx:dx + w]
+
+
 def apply_noise(rgb: npt.NDArray[np.uint8], depth_m: npt.NDArray[np.floating] | None,
-                noise: NoiseModel, rng: np.random.Generator
+                noise: NoiseModel, rng: np.random.Generator, bank: NoiseBank | None = None
                 ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint16] | None]:
-    """Noisy colour and Z16 depth (depth None stays None)."""
+    """Noisy colour and Z16 depth (depth None stays None); `bank` makes it cheap (see above)."""
+    h, w = rgb.shape[:2]
+    if bank is None or bank.size != (h, w):
+        bank = NoiseBank(h, w, rng)
     if noise.rgb_std > 0:
-        jitter = rng.normal(0.0, noise.rgb_std, size=rgb.shape)
-        rgb = np.clip(rgb.astype(np.float32) + jitter, 0, 255).astype(np.uint8)
+        jitter = bank.window(bank.rgb_counts(noise.rgb_std), rng)
+        rgb = np.clip(rgb.astype(np.int16) + jitter, 0, 255).astype(np.uint8)
     if depth_m is None:
         return rgb, None
-    d = depth_m.astype(np.float64)
+    d = depth_m.astype(np.float32)
     if noise.depth_std_m > 0 or noise.depth_std_rel > 0:
-        d = d + rng.normal(0.0, 1.0, size=d.shape) * (noise.depth_std_m + noise.depth_std_rel * d)
+        std = np.float32(noise.depth_std_m) + np.float32(noise.depth_std_rel) * d
+        d = d + bank.window(bank.depth, rng) * std
     z16 = to_z16(d)
     if noise.dropout > 0:
-        z16[rng.random(size=z16.shape) < noise.dropout] = 0
+        z16[bank.window(bank.uniform, rng) < noise.dropout] = 0
     return rgb, z16

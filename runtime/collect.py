@@ -1,0 +1,181 @@
+"""Demo collection: scripted-expert episodes in lockstep, recorded in the project's dataset format.
+
+Workers (separate processes, one sim each) run seeded episodes through the real
+control loop and hand each finished episode to the parent, which alone writes the
+dataset (the writer holds an exclusive lock). Successful episodes are kept as
+demos; with `keep_all` every episode is kept with its label.
+
+Resumable: seeds already in the dataset are skipped, so an interrupted collection
+keeps its finished episodes (the writer is crash-safe) and continues where it
+stopped. Failed seeds are not recorded without `keep_all`, so a resumed run tries
+them again (lockstep is deterministic: they fail again, at the cost of the time).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import multiprocessing as mp
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from vlaconf.runtime.dataset_reader import DatasetReader
+from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
+from vlaconf.runtime.recorder import EpisodeRecorder
+
+
+@dataclass(frozen=True, kw_only=True)
+class CollectJob:
+    task: str
+    suite: str | None
+    robot: str
+    loop_config: str
+
+
+@dataclass
+class _Buffer:
+    """Holds one episode's rows and frames (at record size) until it is judged."""
+
+    sizes: dict[str, tuple[int, int]]
+    steps: list[tuple[dict[str, Any], dict[str, np.ndarray]]] = field(default_factory=list)
+
+    def start_episode(self, spec: EpisodeSpec) -> None:
+        self.steps.clear()
+
+    def step(self, record: StepRecord) -> None:
+        row = EpisodeRecorder.row(record)
+        frames = {c: cv2.resize(record.obs.images[c], (w, h), interpolation=cv2.INTER_AREA)
+                  if record.obs.images[c].shape[:2] != (h, w) else record.obs.images[c]
+                  for c, (h, w) in self.sizes.items() if c in record.obs.images}
+        self.steps.append((row, frames))
+
+    def end_episode(self, result: EpisodeResult) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class Finished:
+    seed: int
+    instruction: str
+    success: bool | None
+    first_success_step: int | None
+    reason: str
+    steps: list[tuple[dict[str, Any], dict[str, np.ndarray]]]
+
+
+def record_sizes(task: Any) -> dict[str, tuple[int, int]]:
+    """Recorded video size per enabled camera: its render size (the stream upscale adds nothing)."""
+    sizes = {}
+    for name in ("scene", "wrist"):
+        cam = getattr(task.cameras, name)
+        if cam.enabled:
+            sizes[name] = (cam.render_height, cam.render_width)
+    return sizes
+
+
+def _worker(job: CollectJob, seeds: list[int], out: Any) -> None:
+    from vlaconf.drivers.description import load_robot
+    from vlaconf.runtime.config import load_loop_config
+    from vlaconf.runtime.loop import ControlLoop
+    from vlaconf.runtime.sim_stack import build_policy, build_sim_stack
+    from vlaconf.sim.task_config import load_task
+
+    robot, task = load_robot(job.robot), load_task(job.task, job.suite)
+    cfg = load_loop_config(job.loop_config)
+    stack = build_sim_stack(robot, task, cfg, realtime=False)
+    buffer = _Buffer(record_sizes(task))
+    loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
+                       policy=build_policy("scripted", stack, robot), clock=stack.clock,
+                       env=stack.env, config=cfg, sinks=[buffer], record_images=True)
+    try:
+        for seed in seeds:
+            spec = EpisodeSpec(index=seed, seed=seed, task=task.name,
+                               instruction=task.instruction_for(seed), start_pose=robot.home,
+                               time_limit_s=task.time_limit_s)
+            r = asyncio.run(loop.run_episode(spec))
+            out.put(Finished(seed, spec.instruction, r.success, r.first_success_step, r.reason,
+                             list(buffer.steps)))
+    finally:
+        loop.close()
+        stack.close()
+        out.put(None)
+
+
+def _results(job: CollectJob, seeds: list[int], workers: int) -> Iterator[Finished]:
+    if workers <= 1:
+        queue: Any = _ListQueue()
+        _worker(job, seeds, queue)
+        yield from (f for f in queue.items if f is not None)
+        return
+    ctx = mp.get_context("spawn")  # fresh interpreters: no inherited GL or thread state
+    q = ctx.Queue(maxsize=4)
+    procs = [ctx.Process(target=_worker, args=(job, seeds[i::workers], q), daemon=True)
+             for i in range(workers)]
+    for p in procs:
+        p.start()
+    running = workers
+    try:
+        while running:
+            item = q.get()
+            if item is None:
+                running -= 1
+            else:
+                yield item
+    finally:
+        for p in procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+
+
+class _ListQueue:
+    def __init__(self) -> None:
+        self.items: list[Finished | None] = []
+
+    def put(self, item: Finished | None) -> None:
+        self.items.append(item)
+
+
+def done_seeds(out: Path) -> set[int]:
+    if not (out / "meta" / "info.json").exists():
+        return set()
+    return {int(e.seed) for e in DatasetReader(out).episodes if e.seed is not None}
+
+
+def collect(job: CollectJob, *, out: Path, episodes: int, seed: int, workers: int,
+            keep_all: bool) -> dict[str, int]:
+    """Run `episodes` seeds from `seed`; returns counts: run, kept, skipped (already there)."""
+    from vlaconf.runtime.config import load_loop_config
+    from vlaconf.sim.task_config import load_task
+
+    task = load_task(job.task, job.suite)
+    have = done_seeds(out)
+    todo = [s for s in range(seed, seed + episodes) if s not in have]
+    counts = {"run": 0, "kept": 0, "succeeded": 0, "skipped": episodes - len(todo)}
+    if not todo:
+        return counts
+    recorder = EpisodeRecorder.open(out, cameras=record_sizes(task),
+                                    loop=load_loop_config(job.loop_config), robot=job.robot)
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("kept {task.fields[kept]}"), TimeRemainingColumn()]
+    try:
+        with Progress(*columns) as bar:
+            tid = bar.add_task(f"collect {job.task}", total=len(todo), kept=0)
+            for fin in _results(job, todo, min(workers, len(todo))):
+                counts["run"] += 1
+                counts["succeeded"] += bool(fin.success)
+                if fin.success or keep_all:
+                    recorder.write_episode(task=job.task, instruction=fin.instruction,
+                                           seed=fin.seed, steps=fin.steps, success=fin.success,
+                                           first_success_step=fin.first_success_step,
+                                           extra={"reason": fin.reason, "suite": job.suite or "standard"})
+                    counts["kept"] += 1
+                bar.update(tid, advance=1, kept=counts["kept"])
+    finally:
+        recorder.close()
+    return counts

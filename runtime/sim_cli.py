@@ -1,0 +1,59 @@
+"""`vlaconf-sim`: simulator tools. `collect` records scripted-expert demos.
+
+Exit status: 0 on success, 2 for bad configuration or arguments, 1 otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from vlaconf.configs.loader import ConfigError
+from vlaconf.runtime.collect import CollectJob, collect
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="vlaconf-sim", description="Simulator tools.")
+    sub = p.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("collect", help="record scripted-expert demos in the dataset format",
+                       description="Run the task's scripted expert on seeded lockstep episodes "
+                       "and record them (LeRobotDataset v3 layout, docs/dataset.md). Seeds "
+                       "already in OUT are skipped, so an interrupted run resumes.")
+    c.add_argument("--task", required=True, help="task name or task YAML path")
+    c.add_argument("--episodes", type=int, required=True, help="episodes (seeds) to run")
+    c.add_argument("--out", type=Path, required=True, help="dataset directory (created or appended)")
+    c.add_argument("--suite", default=None, help="shifted suite (default: standard)")
+    c.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    c.add_argument("--workers", type=int, default=2, help="parallel sim processes (default 2)")
+    c.add_argument("--all", action="store_true",
+                   help="keep every episode with its success label, not only successes")
+    c.add_argument("--robot-config", default="fr3", help="robot config name or path")
+    c.add_argument("--loop-config", default="default", help="loop config name or path")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    if args.episodes < 1 or args.workers < 1:
+        print("error: --episodes and --workers must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        from vlaconf.sim.task_config import load_task
+
+        load_task(args.task, args.suite)  # validate before any process starts
+        job = CollectJob(task=args.task, suite=args.suite, robot=args.robot_config,
+                         loop_config=args.loop_config)
+        counts = collect(job, out=args.out, episodes=args.episodes, seed=args.seed,
+                         workers=args.workers, keep_all=args.all)
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    print(f"collected {args.task}: ran {counts['run']}, succeeded {counts['succeeded']}, "
+          f"kept {counts['kept']}, skipped (already recorded) {counts['skipped']} -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""`vlaconf-sim collect`: demos recorded, labels kept with --all, resumable, bad input refused."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from vlaconf.configs.loader import builtin_path
+from vlaconf.runtime.dataset_reader import DatasetReader
+from vlaconf.runtime.sim_cli import main
+
+
+def short_task(tmp_path: Path, time_limit: float) -> Path:
+    data = yaml.safe_load(builtin_path("tasks", "cup_on_table").read_text())
+    data["time_limit_s"] = time_limit
+    path = tmp_path / "cup_short.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.mark.slow
+def test_collect_records_demos_and_resumes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "demos"
+    assert main(["collect", "--task", "cup_on_table", "--episodes", "2", "--out", str(out),
+                 "--workers", "1"]) == 0
+    reader = DatasetReader(out)
+    assert [e.seed for e in reader.episodes] == [0, 1]
+    for i, ep in enumerate(reader.episodes):
+        assert ep.success is True and ep.first_success_step == ep.length - 1
+        frames = reader.read_frames(i, "observation.images.scene")
+        assert frames.shape == (ep.length, 180, 320, 3)
+        assert reader.read_steps(i)["observation.state"].shape == (ep.length, 8)
+    capsys.readouterr()
+    # Interrupted or not, a second run keeps what is there and runs only the missing seeds.
+    assert main(["collect", "--task", "cup_on_table", "--episodes", "3", "--out", str(out),
+                 "--workers", "1"]) == 0
+    assert "ran 1, succeeded 1, kept 1, skipped (already recorded) 2" in capsys.readouterr().out
+    assert [e.seed for e in DatasetReader(out).episodes] == [0, 1, 2]
+
+
+@pytest.mark.slow
+def test_failures_are_dropped_unless_all(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    task = short_task(tmp_path, 1.0)  # too short for any pick and place
+    out = tmp_path / "only_demos"
+    assert main(["collect", "--task", str(task), "--episodes", "1", "--out", str(out),
+                 "--workers", "1"]) == 0
+    assert "succeeded 0, kept 0" in capsys.readouterr().out
+    labelled = tmp_path / "labelled"
+    assert main(["collect", "--task", str(task), "--episodes", "2", "--out", str(labelled),
+                 "--workers", "2", "--all"]) == 0
+    eps = DatasetReader(labelled).episodes
+    assert sorted(e.seed for e in eps) == [0, 1]
+    assert all(e.success is False and e.first_success_step is None for e in eps)
+    assert all(e.extra["reason"] == "time_limit" for e in eps)
+
+
+def test_bad_arguments_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["collect", "--task", "cup_on_table", "--episodes", "0", "--out",
+                 str(tmp_path / "x")]) == 2
+    assert main(["collect", "--task", "cup_on_table", "--episodes", "1", "--suite", "fog",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "no suite 'fog'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
