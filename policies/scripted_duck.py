@@ -201,19 +201,12 @@ class ScriptedDuckExpert:
         return self._closed_since is None or obs.timestamp - self._closed_since < self.config.close_time
 
     def _decide(self, obs: Observation, tcp: FloatArray, s: _State) -> _Line | _Arc:
-        c = self.config
-        lid_open = s.lid >= math.radians(c.lid_open_deg)
+        """The phase's motion: whatever is held first, then the lid, then the duck."""
+        lid_open = s.lid >= math.radians(self.config.lid_open_deg)
         if self._holds(obs, tcp, s.duck, self._duck_w, 0.035):
             return self._carry(obs, tcp, s, lid_open)
         if self._holds(obs, tcp, s.knob, self._knob_w, 0.02):
-            if self._squeezing(obs):
-                self.phase = "squeeze_knob"
-                return self._hold(1.0)
-            if s.lid < math.radians(c.lid_target_deg):
-                self.phase = "swing"
-                return _Arc(math.radians(c.lid_target_deg) + 0.02, 1.0)
-            self.phase = "release_knob"
-            return self._hold(0.0)
+            return self._swing(obs, s)
         if not lid_open:
             return self._grasp(obs, tcp, s.knob, self._knob_yaw(s), self._knob_w, "knob")
         if np.linalg.norm(tcp[:2] - s.knob[:2]) < 0.05 and tcp[2] < s.knob[2] + 0.07:
@@ -228,6 +221,18 @@ class ScriptedDuckExpert:
             return _Line(np.array([tcp[0], tcp[1], self._rim + 0.18]), self._hold_yaw, 0.0)
         duck_yaw = self._yaw_closing_along(s.duck_yaw + math.pi / 2)
         return self._grasp(obs, tcp, s.duck, duck_yaw, self._duck_w, "duck")
+
+    def _swing(self, obs: Observation, s: _State) -> _Line | _Arc:
+        """Knob in the hand: squeeze, swing the lid past vertical, let go."""
+        target = math.radians(self.config.lid_target_deg)
+        if self._squeezing(obs):
+            self.phase = "squeeze_knob"
+            return self._hold(1.0)
+        if s.lid < target:
+            self.phase = "swing"
+            return _Arc(target + 0.02, 1.0)  # aim a little past: the arm lags its command
+        self.phase = "release_knob"
+        return self._hold(0.0)
 
     def _grasp(self, obs: Observation, tcp: FloatArray, target: FloatArray, yaw: float,
                width: float, name: str) -> _Line:

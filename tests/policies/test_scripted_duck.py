@@ -141,7 +141,7 @@ def test_fixed_seeds_succeed(rig: Rig, seed: int) -> None:
     assert rig.run(rig.expert()) is not None
 
 
-@pytest.mark.parametrize("handoff", ["swing", "reach_duck", "carry"])
+@pytest.mark.parametrize("handoff", ["swing", "reach_duck", "carry", "lower"])
 def test_fresh_expert_takes_over_mid_episode(rig: Rig, handoff: str) -> None:
     rig.world.reset(3)
     rig.phases = []
@@ -149,8 +149,11 @@ def test_fresh_expert_takes_over_mid_episode(rig: Rig, handoff: str) -> None:
     assert k is not None, f"first expert never reached {handoff!r}: {rig.phases}"
     if handoff == "reach_duck":
         assert rig.world.status().lid_angle > np.radians(85)  # the lid is open
-    if handoff == "carry":
-        assert not rig.world.status().released  # the duck is in the closed hand
+    if handoff in ("carry", "lower"):
+        status = rig.world.status()
+        assert not status.released and not status.success  # the duck is in the closed hand
+    if handoff == "lower":  # held over the pot, above the rim: not inside yet
+        assert not rig.world.status().inside
     # A new instance, knowing nothing of the episode so far, continues from the state.
     rig.phases = []
     done = rig.run(rig.expert(), k_start=k, steps=MAX_STEPS - k)
