@@ -31,6 +31,8 @@ class CupExpertConfig:
     # [m/s] TCP speed on straight segments; rows are shortened where a joint would exceed the
     # speeds the driver delivers (joint 2 saturates first on the FR3 at dynamics 0.4).
     speed: float = 0.18
+    # [m/s^2] TCP acceleration of the speed trapezoid: 0 to full speed in 0.3 s.
+    accel: float = 0.6
     approach_height: float = 0.13  # [m] above the cup's centre before descending
     carry_height: float = 0.20  # [m] TCP height while carrying
     grasp_height_frac: float = 0.55  # grasp at this fraction of the cup's height
@@ -78,9 +80,14 @@ class ScriptedCupExpert:
         if "cup_pos" not in obs.sim_state:
             raise ValueError("scripted_cup needs Observation.sim_state['cup_pos'] (sim only)")
         cup = obs.sim_state["cup_pos"]
-        self._hold_at, _ = self._ik.fk(q_start)  # "stay" means stay where we are commanded
+        v_now = self._commanded_velocity(obs.step)
+        start, _ = self._ik.fk(q_start)
+        # "Stay" means come to rest where braking from the commanded motion ends, not snap
+        # back to where the arm was commanded when the observation was taken.
+        speed = float(np.linalg.norm(v_now))
+        self._hold_at = start + v_now * speed / (2.0 * self.config.accel)
         waypoint, closure = self._decide(obs, tcp, cup)
-        rows = self._plan(q_start, waypoint, closure)
+        rows = self._plan(q_start, waypoint, closure, v_now)
         self._last_plan = (obs.step, rows)
         return PolicyOutput(actions=rows)
 
@@ -121,8 +128,8 @@ class ScriptedCupExpert:
         if self._held(obs, tcp, cup):
             return self._carry(obs, tcp, cup, grasp_z, resting)
         if at_goal and resting and np.linalg.norm(tcp[:2] - cup_xy) < 0.03:
-            if obs.gripper_command > 0.0:
-                self.phase = "release"
+            if obs.gripper_command > 0.0 or obs.gripper_width < 2 * self._cup_r + 0.008:
+                self.phase = "release"  # open, and wait until the fingers have let go
                 return self._hold_at.copy(), 0.0
             self.phase = "retreat"
             return np.array([tcp[0], tcp[1], c.carry_height + 0.05]), 0.0
@@ -169,20 +176,44 @@ class ScriptedCupExpert:
 
     # --- motion -----------------------------------------------------------------------
 
-    def _plan(self, q: FloatArray, waypoint: FloatArray, closure: float) -> FloatArray:
-        """Row i: the TCP i steps along the line from the start towards `waypoint` (row 0 = start)."""
+    def _commanded_velocity(self, step: int) -> FloatArray:
+        """TCP velocity [m/s] the previous chunk commands at `step` (zero without one)."""
+        if self._last_plan is None:
+            return np.zeros(3)
+        origin, rows = self._last_plan
+        i = step - origin
+        if not 0 <= i < len(rows) - 1:
+            return np.zeros(3)
+        a, _ = self._ik.fk(rows[i, :7])
+        b, _ = self._ik.fk(rows[i + 1, :7])
+        return (b - a) * self.config.control_hz
+
+    def _plan(self, q: FloatArray, waypoint: FloatArray, closure: float,
+              v_now: FloatArray) -> FloatArray:
+        """Rows along the straight TCP line from the start (row 0) towards `waypoint`.
+
+        The TCP speed follows a trapezoid: from the speed already commanded along this
+        direction, up by `accel` per second to `speed`, and down so it arrives at rest.
+        Starting a move at full speed would be a velocity step: the safety filter clamps
+        it, and a chunk arriving a few steps late would jump by several rows at once.
+        """
         c = self.config
         tcp, _ = self._ik.fk(q)
-        step = c.speed / c.control_hz
+        dt = 1.0 / c.control_hz
         delta = waypoint - tcp
         dist = float(np.linalg.norm(delta))
         direction = delta / dist if dist > 1e-9 else np.zeros(3)
+        v = max(0.0, float(np.dot(v_now, direction)))
         rows = np.empty((c.chunk, 8))
         rows[:, 7] = closure
         rows[0, :7] = q
         q_prev, s = q, 0.0
         for i in range(1, c.chunk):
-            q_prev, s = self._advance(q_prev, tcp, direction, s, min(dist, s + step))
+            brake = float(np.sqrt(2.0 * c.accel * max(0.0, dist - s)))
+            v = min(c.speed, v + c.accel * dt, brake)
+            q_prev, s_new = self._advance(q_prev, tcp, direction, s, min(dist, s + v * dt))
+            v = (s_new - s) / dt  # what the joint limits allowed
+            s = s_new
             rows[i, :7] = q_prev
         return rows
 

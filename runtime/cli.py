@@ -21,7 +21,7 @@ from vlaconf.drivers.description import load_robot
 from vlaconf.runtime.config import load_loop_config
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec
 from vlaconf.runtime.loop import ControlLoop
-from vlaconf.runtime.sim_stack import POLICIES, build_policy, build_sim_stack
+from vlaconf.runtime.sim_stack import POLICIES, build_hooks, build_policy, build_sim_stack
 from vlaconf.runtime.timing import CycleStats
 from vlaconf.sim.task_config import load_task
 
@@ -49,6 +49,9 @@ def parser() -> argparse.ArgumentParser:
                    help="robot name (configs/robots/<name>.yaml) or path (default fr3)")
     p.add_argument("--loop-config", default="default",
                    help="loop settings: name under configs/runtime/ or path (default: default)")
+    p.add_argument("--supervisor-config", default=None, metavar="FILE",
+                   help="supervisor YAML: safety rules, limits and margins "
+                        "(default: configs/supervisor/default.yaml)")
     p.add_argument("--record", type=Path, default=None, metavar="DIR",
                    help="record every episode to DIR (LeRobotDataset v3 layout, docs/dataset.md)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE",
@@ -63,7 +66,15 @@ def _episode_line(r: EpisodeResult) -> str:
     return (f"episode {r.spec.index:3d} seed {r.spec.seed:5d} {mark[r.success]} "
             f"steps {r.steps:4d} sim {r.sim_duration_s:5.1f}s wall {r.wall_duration_s:5.2f}s "
             f"loop p99 {s['overhead_p99_ms']:.2f}ms starved {int(s['starved_cycles'])}"
+            + _safety_text(r)
             + ("" if r.reason in ("success", "time_limit") else f" [dim]{r.reason}[/]"))
+
+
+def _safety_text(r: EpisodeResult) -> str:
+    counts = r.notes.get("safety_counts")
+    if not isinstance(counts, dict) or not counts:
+        return " safety ok"
+    return " safety " + ",".join(f"{k}={v}" for k, v in sorted(counts.items()))
 
 
 def summarize(results: Sequence[EpisodeResult]) -> dict[str, float]:
@@ -99,9 +110,10 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
         cams = {c.name: sizes[c.name] for c in stack.cameras}
         sinks.append(EpisodeRecorder.open(args.record, cameras=cams, loop=loop_cfg,
                                           robot=robot.name))
+    hooks = build_hooks(robot, loop_cfg, args.supervisor_config)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
                        clock=stack.clock, env=stack.env, config=loop_cfg, sinks=sinks,
-                       record_images=args.record is not None)
+                       hooks=hooks, record_images=args.record is not None)
     results: list[EpisodeResult] = []
     try:
         for i in range(args.episodes):

@@ -70,6 +70,9 @@ class EpisodeResult:
     reason: str  # "success", "time_limit", "aborted: ..."
     stats: CycleStats = field(default_factory=CycleStats)
     watchdog_trips: int = 0
+    # Hooks add their episode summaries here (JSON-able), e.g. the safety filter's counts;
+    # the recorder stores them with the episode.
+    notes: dict[str, object] = field(default_factory=dict)
 
 
 class Environment(Protocol):

@@ -92,7 +92,7 @@ class EpisodeRecorder:
         self.writer.end_episode(success=result.success,
                                 first_success_step=result.first_success_step,
                                 extra={"reason": result.reason, "steps": result.steps,
-                                       "watchdog_trips": result.watchdog_trips})
+                                       "watchdog_trips": result.watchdog_trips, **result.notes})
 
     def close(self) -> None:
         self.writer.close()

@@ -20,10 +20,13 @@ from vlaconf.policies.base import Policy
 from vlaconf.policies.experts import build_expert
 from vlaconf.runtime.clock import Clock, LockstepClock, RealtimeClock
 from vlaconf.runtime.config import LoopConfig
+from vlaconf.runtime.episode import LoopHook
 from vlaconf.sim.l515_model import NoiseModel
 from vlaconf.sim.scene import SCENE_CAMERA, WRIST_CAMERA
 from vlaconf.sim.task_config import CameraConfig, TaskConfig, WristCameraConfig
 from vlaconf.sim.world import RealtimeRunner, SimWorld
+from vlaconf.supervisor.config import load_supervisor_config
+from vlaconf.supervisor.safety import SafetyFilter, SafetyFilterHook
 
 POLICIES = ("scripted",)
 
@@ -103,6 +106,13 @@ def _camera(world: SimWorld, name: str, cam: CameraConfig | WristCameraConfig,
                         latency=cam.latency_s, max_render_hz=cam.max_render_hz,
                         noise=NoiseModel(rgb_std=n.rgb_std, depth_std_m=n.depth_std_m,
                                          depth_std_rel=n.depth_std_rel, dropout=n.dropout))
+
+
+def build_hooks(robot: RobotDescription, loop: LoopConfig,
+                supervisor_config: str | None = None) -> list[LoopHook]:
+    """The loop's hooks, in order; the safety filter is last so it sees what would be sent."""
+    cfg = load_supervisor_config(supervisor_config)
+    return [SafetyFilterHook(SafetyFilter(robot, cfg.safety, period_s=loop.period))]
 
 
 def build_policy(name: str, stack: SimStack, robot: RobotDescription) -> Policy:

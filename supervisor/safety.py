@@ -280,5 +280,8 @@ class SafetyFilterHook:
     def on_episode_end(self, result: object) -> None:
         report = self.filter.report()
         self.episodes.append(report)
+        notes = getattr(result, "notes", None)
+        if isinstance(notes, dict):
+            notes.update(report)
         if report["safety_counts"]:
             log.info("episode safety summary: %s", report["safety_counts"])
