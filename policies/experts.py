@@ -8,12 +8,14 @@ from typing import Any
 from vlaconf.policies.base import Policy
 from vlaconf.policies.scripted_cup import ScriptedCupExpert
 from vlaconf.policies.scripted_duck import ScriptedDuckExpert
+from vlaconf.policies.scripted_towel import ScriptedTowelExpert
 from vlaconf.sim.world import SimWorld
 
 ExpertFactory = Callable[[SimWorld, Any, str], Policy]
 
 _EXPERTS: dict[str, ExpertFactory] = {
     "cup_on_table": ScriptedCupExpert,
+    "fold_towel": ScriptedTowelExpert,
     "duck_into_cooker": ScriptedDuckExpert,
 }
 
