@@ -98,8 +98,8 @@ class FoldTowelConfig(BaseTaskConfig):
     name: Literal["fold_towel"]
     towel: TowelConfig
     grasp: GraspConfig = GraspConfig()
-    # The expert's fold: corner (0, 0) of the grid onto corner (n-1, n-1), the
-    # antidiagonal fold line; success accepts any fold in half.
+    # The expert folds corner (0, n-1) of the grid onto (n-1, 0), along the diagonal of mesh
+    # edges through (0, 0) and (n-1, n-1); success accepts any fold in half.
     success: TowelSuccessConfig = TowelSuccessConfig()
 
 
