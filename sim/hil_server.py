@@ -1,0 +1,555 @@
+"""The hardware-in-the-loop robot: franky-sim's MuJoCo FR3 with a task scene, on the libfranka protocol.
+
+`python -m vlaconf.sim.hil_server --task cup_on_table [--host 127.0.0.1]` starts
+franky-sim's `MujocoSimulator` with the task's objects, table and scene camera
+added to its MJCF, binds the libfranka robot (TCP/UDP 1337) and hand (1338)
+servers on `--host`, and steps physics at 1 kHz against a wall-clock deadline
+(franky-sim's own loop sleeps a fixed 1 ms and runs at about 0.87x; see FACTS.md).
+The real `FrankaArm`/`FrankaGripper` drivers connect to it as to a robot.
+
+Over zenoh (peer, loopback by default; key space below, `<r>` = `--robot`):
+- `vlaconf/<r>/sim/camera/<camera>`: camera frames, `encode_frame` layout;
+- `vlaconf/<r>/sim/status`: JSON `{"v": 1, "sim_time", "wall_time", "seed",
+  "success", "privileged": {name: [floats]}}` at `status_hz`, judged by the
+  task's own `evaluate` (the same predicate as the in-process sim);
+- `vlaconf/<r>/sim/reset`: queryable; payload `{"seed": int}` re-randomises the
+  task's objects between two physics steps and replies `{"v": 1, "ok": true,
+  "seed"}`. The arm is not teleported (franky's motion would see a jump): the
+  episode's start guard moves it.
+
+The scene is the task's `build(spec)` run on an empty `MjSpec`, exported with
+`MjSpec.to_xml()` and grafted into franky-sim's worldbody (franky-sim builds
+its scene as MJCF XML, not as an `MjSpec`). franky-sim's ground plane is moved
+down to the floor height of the in-process scene, so the table box is the
+surface the cup rests on, as there.
+
+Rendering reads a shadow `MjData`: a post-step callback copies `qpos` under a
+lock (about 1 us), the render thread (niced, so physics keeps 1.00x real time)
+runs `mj_kinematics` + `mj_camlight` on its copy; rendering the live data would
+see torn states (franky-sim takes no lock around `mj_step`). Shadows, MSAA and
+reflections are off (5-20x cheaper on llvmpipe).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import math
+import os
+import queue
+import signal
+import struct
+import sys
+import threading
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import mujoco
+import numpy as np
+import numpy.typing as npt
+import zenoh
+
+from vlaconf.sim.scene_handles import SceneHandles
+from vlaconf.sim.task_base import Task
+from vlaconf.sim.task_config import BaseTaskConfig
+from vlaconf.sim.tasks import make_task
+
+log = logging.getLogger(__name__)
+
+FRAME_VERSION = 1
+STATUS_VERSION = 1
+DEPTH_SCALE = 0.00025  # [m per count] L515 Z16 units, as the in-process sim camera
+MIN_RANGE = 0.25  # [m] the L515's minimum range
+FLOOR_Z = -0.76  # [m] the in-process scene's floor; the table top is z = 0
+PHYSICS_DT = 0.001  # franky-sim's fixed timestep
+ROBOT_PREFIX = "robot0_"
+SCENE_CAMERA = "scene"
+
+
+def sim_key(robot: str, *parts: str) -> str:
+    return "/".join(("vlaconf", robot, "sim", *parts))
+
+
+# --- zenoh ----------------------------------------------------------------------------
+
+
+def zenoh_config(*, mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = (),
+                 multicast_scouting: bool = False) -> zenoh.Config:
+    """A zenoh config with explicit endpoints (e.g. `tcp/127.0.0.1:7447`); scouting off by default."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
+    return cfg
+
+
+# --- frame codec ----------------------------------------------------------------------
+
+_LEN = struct.Struct("<I")
+
+
+def encode_frame(*, camera: str, index: int, wall_time: float, sim_time: float,
+                 rgb: npt.NDArray[np.uint8], depth: npt.NDArray[np.uint16] | None,
+                 depth_scale: float = DEPTH_SCALE) -> bytes:
+    """`<u32 header length><UTF-8 JSON header><RGB8 H*W*3 bytes><Z16 little-endian H*W*2 bytes, if depth>`.
+
+    Header: `{"v": 1, "camera", "index", "wall_time" (capture, Unix s), "sim_time",
+    "height", "width", "depth": bool, "depth_scale" (m per count)}`.
+    """
+    h, w = rgb.shape[:2]
+    header = json.dumps({"v": FRAME_VERSION, "camera": camera, "index": index,
+                         "wall_time": wall_time, "sim_time": sim_time, "height": h, "width": w,
+                         "depth": depth is not None, "depth_scale": depth_scale}).encode()
+    parts = [_LEN.pack(len(header)), header, np.ascontiguousarray(rgb, dtype=np.uint8).tobytes()]
+    if depth is not None:
+        parts.append(np.ascontiguousarray(depth, dtype="<u2").tobytes())
+    return b"".join(parts)
+
+
+@dataclass(frozen=True, kw_only=True)
+class DecodedFrame:
+    camera: str
+    index: int
+    wall_time: float
+    sim_time: float
+    depth_scale: float
+    rgb: npt.NDArray[np.uint8]
+    depth: npt.NDArray[np.uint16] | None
+
+
+def decode_frame(payload: bytes) -> DecodedFrame:
+    """Inverse of `encode_frame`; `ValueError` naming what is wrong for a malformed payload."""
+    if len(payload) < _LEN.size:
+        raise ValueError(f"frame payload of {len(payload)} bytes has no header")
+    (n,) = _LEN.unpack_from(payload)
+    try:
+        header = json.loads(payload[_LEN.size:_LEN.size + n])
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"frame header is not JSON: {exc}") from exc
+    if not isinstance(header, dict) or header.get("v") != FRAME_VERSION:
+        raise ValueError(f"frame header version {header.get('v') if isinstance(header, dict) else header!r}"
+                         f" is not {FRAME_VERSION}")
+    h, w = int(header["height"]), int(header["width"])
+    start = _LEN.size + n
+    rgb_end = start + h * w * 3
+    depth_end = rgb_end + (h * w * 2 if header["depth"] else 0)
+    if len(payload) != depth_end:
+        raise ValueError(f"frame payload is {len(payload)} bytes, header says {depth_end}")
+    rgb = np.frombuffer(payload, dtype=np.uint8, count=h * w * 3, offset=start).reshape(h, w, 3)
+    depth = None
+    if header["depth"]:
+        depth = np.frombuffer(payload, dtype="<u2", count=h * w, offset=rgb_end).reshape(h, w)
+        depth = depth.astype(np.uint16)
+    return DecodedFrame(camera=str(header["camera"]), index=int(header["index"]),
+                        wall_time=float(header["wall_time"]), sim_time=float(header["sim_time"]),
+                        depth_scale=float(header["depth_scale"]), rgb=rgb.copy(), depth=depth)
+
+
+def to_z16(depth_m: np.ndarray) -> npt.NDArray[np.uint16]:
+    counts = np.round(depth_m / DEPTH_SCALE)
+    valid = (depth_m >= MIN_RANGE) & (counts <= np.iinfo(np.uint16).max)
+    out: npt.NDArray[np.uint16] = np.where(valid, counts, 0).astype(np.uint16)
+    return out
+
+
+# --- scene ----------------------------------------------------------------------------
+
+
+def _look_at_xyaxes(pos: Sequence[float], lookat: Sequence[float]) -> list[float]:
+    forward = np.asarray(lookat, dtype=float) - np.asarray(pos, dtype=float)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    if np.linalg.norm(right) < 1e-6:
+        right = np.cross(forward, [1.0, 0.0, 0.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    return [*right.tolist(), *up.tolist()]
+
+
+def task_scene_xml(task: Task) -> ET.Element:
+    """The task's table, objects and scene camera as an MJCF `<mujoco>` element (via `MjSpec`)."""
+    cfg = task.config
+    spec = mujoco.MjSpec()
+    t = cfg.table
+    spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX,
+                            size=[t.half_size[0], t.half_size[1], 0.02],
+                            pos=[t.center[0], t.center[1], -0.02], rgba=t.rgba,
+                            friction=[0.8, 0.01, 0.001])
+    task.build(spec)
+    s = cfg.cameras.scene
+    if s.enabled:
+        spec.worldbody.add_camera(name=SCENE_CAMERA, pos=s.pos, fovy=s.fovy_deg,
+                                  xyaxes=_look_at_xyaxes(s.pos, s.lookat))
+    spec.compile()
+    return ET.fromstring(spec.to_xml())
+
+
+def attach_task(sim: Any, task: Task) -> None:
+    """Graft the task's scene into a franky-sim `MujocoSimulator` before `init()`."""
+    scene = task_scene_xml(task)
+    world = scene.find("worldbody")
+    assert world is not None
+    for child in list(world):
+        sim.worldbody.append(child)
+    asset = scene.find("asset")
+    if asset is not None and len(asset):
+        target = sim.scene.find("asset")
+        for child in list(asset):
+            target.append(child)
+    for geom in sim.worldbody.findall("geom"):
+        if geom.get("name") == "ground":
+            geom.set("pos", f"0 0 {FLOOR_Z}")
+    visual = sim.scene.find("visual")
+    quality = visual.find("quality")
+    quality.set("shadowsize", "0")
+    quality.set("offsamples", "0")
+    ET.SubElement(visual, "global", offwidth="1920", offheight="1080")
+    ET.SubElement(visual, "map", znear="0.01")
+    for light in sim.worldbody.iter("light"):
+        light.set("castshadow", "false")
+    for mat in sim.scene.iter("material"):
+        if "reflectance" in mat.attrib:
+            mat.set("reflectance", "0")
+
+
+def _handles(model: mujoco.MjModel, cameras: tuple[str, ...]) -> SceneHandles:
+    fingers = tuple(f"{ROBOT_PREFIX}{n}" for n in ("left_finger", "right_finger"))
+    return SceneHandles(
+        arm_joints=tuple(f"{ROBOT_PREFIX}fr3_joint{i}" for i in range(1, 8)),
+        arm_actuators=tuple(f"{ROBOT_PREFIX}fr3_joint{i}" for i in range(1, 8)),
+        gripper_actuator=f"{ROBOT_PREFIX}hand", gripper_tendon="", tcp_site="",
+        finger_bodies=fingers, cameras=cameras)
+
+
+# --- the server -----------------------------------------------------------------------
+
+
+@dataclass
+class ServerStats:
+    steps: int = 0
+    slips: int = 0
+    frames: int = 0
+    render_ms: list[float] = field(default_factory=list)
+    started: float = 0.0
+    sim_start: float = 0.0
+
+    def rate(self, sim_time: float) -> float:
+        wall = time.perf_counter() - self.started
+        return (sim_time - self.sim_start) / wall if wall > 0 else float("nan")
+
+
+class HilServer:
+    """franky-sim + task scene + zenoh publishing, all threads owned here; `start()` / `stop()`.
+
+    `task` None: the bare robot (driver tests). `zenoh_cfg` None: no zenoh (no camera, status or reset).
+    """
+
+    def __init__(self, *, host: str = "127.0.0.1", task: BaseTaskConfig | None = None,
+                 initial_q: Sequence[float] | None = None, robot: str = "fr3",
+                 zenoh_cfg: zenoh.Config | None = None, camera_fps: float | None = None,
+                 status_hz: float = 30.0, rate: float = 1.0, max_catch_up: int = 20,
+                 seed: int = 0):
+        self.host = host
+        self.robot = robot
+        self.task_config = task
+        self.task: Task | None = make_task(task) if task is not None else None
+        self._initial_q = tuple(initial_q) if initial_q is not None else None
+        self._zenoh_cfg = zenoh_cfg
+        s = task.cameras.scene if task is not None else None
+        # Render size and rate: the task camera's render settings where it has them (the
+        # published image is what a simulated L515 renders; CPU rendering caps the rate).
+        default_fps = 0.0
+        self.camera_size = (0, 0)
+        if s is not None:
+            default_fps = min(float(s.fps), float(getattr(s, "max_render_hz", s.fps)))
+            self.camera_size = (int(getattr(s, "render_height", s.height)),
+                                int(getattr(s, "render_width", s.width)))
+        self.camera_fps = camera_fps if camera_fps is not None else default_fps
+        self._camera = s if s is not None and s.enabled and self.camera_fps > 0 else None
+        self._status_every = max(1, round(1.0 / (status_hz * PHYSICS_DT)))
+        self.rate = rate
+        self.max_catch_up = max_catch_up
+        self.seed = seed
+        self.stats = ServerStats()
+        self._sim: Any = None
+        self._server: Any = None
+        self._stop = threading.Event()
+        self._frozen_until = 0.0
+        self._threads: list[threading.Thread] = []
+        self._requests: queue.Queue[tuple[int, threading.Event]] = queue.Queue()
+        self._shadow_lock = threading.Lock()
+        self._shadow_qpos: np.ndarray | None = None
+        self._shadow_time = 0.0
+        self._session: zenoh.Session | None = None
+        self._decls: list[Any] = []
+        self.last_status: dict[str, Any] = {}
+
+    # --- lifecycle --------------------------------------------------------------------
+
+    def start(self) -> None:
+        import franky_sim
+        from franky_sim.mujoco_simulator import MujocoSimulator
+
+        sim = MujocoSimulator()
+        if self._initial_q is not None:
+            sim.add_robot(initial_q=self._initial_q)
+        else:
+            sim.add_robot()
+        if self.task is not None:
+            attach_task(sim, self.task)
+        sim.init()
+        server = franky_sim.SimulationServer(sim, hostname_candidates=[self.host])
+        try:
+            server.init()  # compiles the model, binds 1337 (robot) and 1338 (hand)
+        except OSError as exc:
+            raise RuntimeError(f"franky-sim cannot bind {self.host}:1337/1338: {exc}") from exc
+        self._sim, self._server = sim, server
+        if self.task is not None:
+            cams = (SCENE_CAMERA,) if self._camera is not None else ()
+            self.task.bind(sim.model, _handles(sim.model, cams))
+            self._apply_reset(self.seed)
+        sim.register_post_step_callback(self._post_step)
+        self._copy_shadow()
+        if self._zenoh_cfg is not None:
+            self._open_zenoh(self._zenoh_cfg)
+        self._spawn(self._physics, "hil-physics")
+        if self._camera is not None and self._session is not None:
+            ready = threading.Event()
+            self._spawn(lambda: self._render(ready), "hil-render")
+            if not ready.wait(30.0):
+                raise RuntimeError("HIL camera renderer did not start in 30 s")
+
+    def stop(self) -> None:
+        self._stop.set()
+        for th in self._threads:
+            th.join(timeout=5.0)
+        self._threads.clear()
+        for d in self._decls:
+            with contextlib.suppress(Exception):
+                d.undeclare()
+        self._decls.clear()
+        if self._session is not None:
+            with contextlib.suppress(Exception):
+                self._session.close()  # type: ignore[no-untyped-call]
+            self._session = None
+        if self._server is not None:
+            self._server.cleanup()
+            self._server = None
+        if self._sim is not None:
+            with contextlib.suppress(RuntimeError):
+                self._sim.cleanup()
+            self._sim = None
+
+    def __enter__(self) -> HilServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def freeze(self, duration: float) -> None:
+        """Stop stepping and answering the robot for `duration` [s]: a hung controller or cut cable."""
+        self._frozen_until = time.perf_counter() + duration
+
+    @property
+    def sim_time(self) -> float:
+        return float(self._sim.data.time) if self._sim is not None else 0.0
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        return self._sim.model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        """Live data: read it only from the physics thread or while the server is stopped."""
+        return self._sim.data
+
+    def request_reset(self, seed: int, timeout: float = 2.0) -> bool:
+        """Re-randomise the task between two physics steps; True once applied."""
+        done = threading.Event()
+        self._requests.put((seed, done))
+        return done.wait(timeout)
+
+    # --- threads ----------------------------------------------------------------------
+
+    def _spawn(self, target: Any, name: str) -> None:
+        th = threading.Thread(target=target, name=name, daemon=True)
+        th.start()
+        self._threads.append(th)
+
+    def _physics(self) -> None:
+        st = self.stats
+        st.started, st.sim_start = time.perf_counter(), self.sim_time
+        wall0, n = time.perf_counter(), 0
+        while not self._stop.is_set():
+            if time.perf_counter() < self._frozen_until:
+                time.sleep(0.001)
+                wall0, n = time.perf_counter(), 0
+                continue
+            while not self._requests.empty():
+                seed, done = self._requests.get_nowait()
+                self._apply_reset(seed)
+                done.set()
+            self._server.run_once(realtime=False)
+            n += 1
+            st.steps += 1
+            delay = wall0 + n * PHYSICS_DT / self.rate - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            elif -delay > self.max_catch_up * PHYSICS_DT:
+                st.slips += 1  # a stall is not made up in a burst: the time base slips
+                wall0, n = time.perf_counter(), 0
+
+    def _apply_reset(self, seed: int) -> None:
+        assert self.task is not None
+        self.seed = seed
+        self.task.randomize(self._sim.data, np.random.default_rng(seed))
+        mujoco.mj_forward(self._sim.model, self._sim.data)
+
+    def _post_step(self, sim: Any) -> None:
+        self._copy_shadow()
+        if self.task is not None and self._session is not None and self.stats.steps % self._status_every == 0:
+            self._publish_status()
+
+    def _copy_shadow(self) -> None:
+        d = self._sim.data
+        with self._shadow_lock:
+            if self._shadow_qpos is None:
+                self._shadow_qpos = d.qpos.copy()
+            else:
+                self._shadow_qpos[:] = d.qpos
+            self._shadow_time = float(d.time)
+
+    def _publish_status(self) -> None:
+        assert self.task is not None and self._session is not None
+        d = self._sim.data
+        status = self.task.evaluate(d)
+        msg = {"v": STATUS_VERSION, "sim_time": float(d.time), "wall_time": time.time(),
+               "seed": self.seed, "success": bool(status.success),
+               "privileged": {k: np.asarray(v, dtype=float).tolist()
+                              for k, v in self.task.privileged(d).items()}}
+        self.last_status = msg
+        self._session.put(sim_key(self.robot, "status"), json.dumps(msg))
+
+    def _render(self, ready: threading.Event) -> None:
+        assert self._camera is not None and self._session is not None
+        with contextlib.suppress(AttributeError, OSError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+        m = self._sim.model
+        shadow = mujoco.MjData(m)
+        c = self._camera
+        h, w = self.camera_size
+        rgb_r = mujoco.Renderer(m, h, w)
+        depth_r = None
+        if c.depth:
+            depth_r = mujoco.Renderer(m, h, w)
+            depth_r.enable_depth_rendering()
+        key = sim_key(self.robot, "camera", SCENE_CAMERA)
+        pub = self._session.declare_publisher(key)
+        ready.set()
+        period = 1.0 / self.camera_fps
+        next_t = time.perf_counter()
+        index = 0
+        try:
+            while not self._stop.is_set():
+                t0 = time.perf_counter()
+                with self._shadow_lock:
+                    assert self._shadow_qpos is not None
+                    shadow.qpos[:] = self._shadow_qpos
+                    shadow.time = self._shadow_time
+                wall = time.time()
+                mujoco.mj_kinematics(m, shadow)
+                mujoco.mj_camlight(m, shadow)
+                rgb_r.update_scene(shadow, SCENE_CAMERA)
+                rgb = rgb_r.render()
+                depth = None
+                if depth_r is not None:
+                    depth_r.update_scene(shadow, SCENE_CAMERA)
+                    depth = to_z16(depth_r.render())
+                index += 1
+                pub.put(encode_frame(camera=SCENE_CAMERA, index=index, wall_time=wall,
+                                     sim_time=float(shadow.time), rgb=rgb, depth=depth))
+                self.stats.frames += 1
+                self.stats.render_ms.append((time.perf_counter() - t0) * 1e3)
+                next_t += period
+                delay = next_t - time.perf_counter()
+                if delay > 0:
+                    self._stop.wait(delay)
+                else:
+                    next_t = time.perf_counter()
+        finally:
+            pub.undeclare()  # type: ignore[no-untyped-call]
+            rgb_r.close()
+            if depth_r is not None:
+                depth_r.close()
+
+    def _open_zenoh(self, cfg: zenoh.Config) -> None:
+        self._session = zenoh.open(cfg)
+        if self.task is not None:
+            self._decls.append(self._session.declare_queryable(sim_key(self.robot, "reset"),
+                                                               self._on_reset))
+
+    def _on_reset(self, query: zenoh.Query) -> None:
+        try:
+            raw = query.payload.to_bytes() if query.payload is not None else b"{}"
+            seed = int(json.loads(raw or b"{}").get("seed", self.seed))
+        except (ValueError, TypeError, AttributeError) as exc:
+            query.reply(query.key_expr, json.dumps({"v": STATUS_VERSION, "ok": False,
+                                                    "error": f"bad reset request: {exc}"}))
+            return
+        ok = self.request_reset(seed)
+        query.reply(query.key_expr, json.dumps({"v": STATUS_VERSION, "ok": ok, "seed": seed}))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from vlaconf.sim.task_config import load_task
+
+    p = argparse.ArgumentParser(prog="python -m vlaconf.sim.hil_server",
+                                description="franky-sim FR3 with a task scene, for --robot fr3 HIL runs")
+    p.add_argument("--task", required=True, help="task name or task YAML")
+    p.add_argument("--host", default="127.0.0.1", help="address for libfranka's ports 1337/1338")
+    p.add_argument("--robot", default="fr3", help="robot name in the zenoh key space")
+    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                   help="zenoh listen endpoint (default tcp/127.0.0.1:7447); repeatable")
+    p.add_argument("--camera-fps", type=float, default=None, help="override the task camera's fps (0: off)")
+    p.add_argument("--home", type=float, nargs=7, default=None, metavar="Q",
+                   help="initial joint positions [rad] (default: franky-sim's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-v", "--verbose", action="store_true")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    listen = args.zenoh_listen or ["tcp/127.0.0.1:7447"]
+    server = HilServer(host=args.host, task=load_task(args.task), robot=args.robot,
+                       initial_q=args.home, zenoh_cfg=zenoh_config(listen=listen),
+                       camera_fps=args.camera_fps, seed=args.seed)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        server.start()
+    except (RuntimeError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(f"hil_server ready: franka {args.host}:1337 zenoh {','.join(listen)}", flush=True)
+    try:
+        while not stop.wait(5.0):
+            log.info("sim %.1f s, rate %.3fx, slips %d, frames %d", server.sim_time,
+                     server.stats.rate(server.sim_time), server.stats.slips, server.stats.frames)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        rate = server.stats.rate(server.sim_time)
+        server.stop()
+        if not math.isnan(rate):
+            print(f"hil_server stopped: real-time factor {rate:.3f}, slips {server.stats.slips}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
