@@ -1,0 +1,85 @@
+"""End to end on loopback: the HIL server (franky-sim + cup_on_table, a subprocess) and the real
+hardware composition (FrankaArm/FrankaGripper over libfranka's protocol, zenoh camera and task
+status) running one scripted episode through the control loop."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import random
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from vlaconf.drivers.description import load_robot
+from vlaconf.runtime.config import load_loop_config
+from vlaconf.runtime.episode import EpisodeSpec
+from vlaconf.runtime.hw_stack import HilEnvironment, build_hw_policy, build_hw_stack
+from vlaconf.runtime.loop import ControlLoop
+from vlaconf.sim.task_config import load_task
+
+pytestmark = pytest.mark.hil
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def hil_server() -> Iterator[tuple[str, str]]:
+    host = f"127.{random.randint(60, 250)}.{random.randint(0, 255)}.{random.randint(1, 254)}"
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    home = [str(q) for q in load_robot("fr3").home]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vlaconf.sim.hil_server", "--task", "cup_on_table", "--host", host,
+         "--zenoh-listen", endpoint, "--camera-fps", "5", "--home", *home],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ})
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert "hil_server ready" in line, line + proc.stdout.read()
+    yield host, endpoint
+    proc.terminate()
+    out, _ = proc.communicate(timeout=20)
+    print(out)
+    assert proc.returncode == 0, out
+
+
+def test_scripted_episode_over_libfranka_and_zenoh(hil_server: tuple[str, str]) -> None:
+    host, endpoint = hil_server
+    robot = load_robot("fr3")
+    task = load_task("cup_on_table")
+    loop_cfg = load_loop_config("default")
+    stack = build_hw_stack(robot, task, loop_cfg, robot_ip=host, hil=True, zenoh_connect=[endpoint])
+    assert isinstance(stack.env, HilEnvironment)
+    policy = build_hw_policy("scripted", robot, task)
+    loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
+                       clock=stack.clock, env=stack.env, config=loop_cfg)
+    spec = EpisodeSpec(index=0, seed=3, task=task.name, instruction=task.instruction,
+                       start_pose=robot.home, time_limit_s=30.0)
+    t0 = time.perf_counter()
+    try:
+        result = asyncio.run(loop.run_episode(spec))
+        cam = stack.cameras[0]
+        # The scripted expert reads no images (so the loop does not wait on them); the camera
+        # stream is checked here: frames arrived all episode long and the newest is fresh.
+        frame = asyncio.run(cam.latest(0.5))
+        assert frame.rgb.shape == (180, 320, 3) and frame.depth is not None and frame.depth.max() > 0
+        frames = (cam.received, cam.dropped)  # type: ignore[attr-defined]
+    finally:
+        loop.close()
+        stack.close()
+    wall = time.perf_counter() - t0
+    s = result.stats.summary()
+    print(f"episode: {result.reason} steps {result.steps} wall {wall:.1f}s sent {stack.arm.commands_sent} "
+          f"loop p99 {s['overhead_p99_ms']:.2f}ms starved {s['starved_cycles']:.0f} "
+          f"stale {result.stats.stale_frames} frames {frames} trips {result.watchdog_trips}")
+    assert result.reason == "success", result.reason
+    assert result.success is True and stack.arm.fault is None
+    assert result.watchdog_trips == 0
+    assert frames[0] > 10
