@@ -46,6 +46,7 @@ from vlaconf.sim.l515_model import (
     resize_rgb,
     to_z16,
 )
+from vlaconf.sim.scene import ROBOT_COLLISION_GROUP, ROBOT_VISUAL_GROUP
 from vlaconf.sim.world import SimWorld
 
 __all__ = ["DEPTH_SCALE", "MIN_RANGE", "MujocoCamera", "to_z16"]
@@ -64,7 +65,7 @@ class MujocoCamera:
     def __init__(self, world: SimWorld, camera: str, *, width: int, height: int, fps: float,
                  depth: bool, realtime: bool, render_size: tuple[int, int] | None = None,
                  latency: float = 0.0, noise: NoiseModel | None = None,
-                 max_render_hz: float = 10.0):
+                 max_render_hz: float = 10.0, detail: str = "visual"):
         """width, height: stream size [px]; render_size: (width, height) rendered internally
         (default: the stream size); latency [s] from capture to availability."""
         if camera not in world.handles.cameras:
@@ -77,6 +78,12 @@ class MujocoCamera:
         self._latency = latency
         self._noise = noise or NoiseModel()
         self._render_period = 1.0 / max_render_hz
+        self._option = mujoco.MjvOption()
+        if detail == "collision":
+            self._option.geomgroup[ROBOT_VISUAL_GROUP] = 0
+            self._option.geomgroup[ROBOT_COLLISION_GROUP] = 1
+        elif detail != "visual":
+            raise DriverError(f"camera {camera!r}: detail must be 'visual' or 'collision'")
         cam_id = world.model.camera(camera).id
         self.intrinsics: Intrinsics = pinhole(width, height, float(world.model.cam_fovy[cam_id]))
         self._slots: collections.deque[_Slot] = collections.deque(maxlen=16)
@@ -190,12 +197,12 @@ class MujocoCamera:
         d.qpos[:], d.qvel[:], d.time = slot.qpos, slot.qvel, slot.time
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
-        self._renderer.update_scene(d, self._camera)
+        self._renderer.update_scene(d, self._camera, scene_option=self._option)
         w, h = self._out
         rgb = resize_rgb(self._renderer.render(), w, h)
         depth_m = None
         if self._depth_renderer is not None:
-            self._depth_renderer.update_scene(d, self._camera)
+            self._depth_renderer.update_scene(d, self._camera, scene_option=self._option)
             depth_m = resize_depth(self._depth_renderer.render(), w, h)
         if self._noise.active:
             rgb, depth = apply_noise(rgb, depth_m, self._noise, self._frame_rng(slot.k),

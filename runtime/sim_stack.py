@@ -104,6 +104,7 @@ def _camera(world: SimWorld, name: str, cam: CameraConfig | WristCameraConfig,
                         depth=cam.depth, realtime=realtime,
                         render_size=(cam.render_width, cam.render_height),
                         latency=cam.latency_s, max_render_hz=cam.max_render_hz,
+                        detail=cam.detail,
                         noise=NoiseModel(rgb_std=n.rgb_std, depth_std_m=n.depth_std_m,
                                          depth_std_rel=n.depth_std_rel, dropout=n.dropout))
 

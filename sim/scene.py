@@ -78,6 +78,17 @@ def _configure_arm(spec: mujoco.MjSpec, arm: ArmAsset) -> tuple[str, ...]:
     return tuple(names)
 
 
+ROBOT_VISUAL_GROUP = 2
+ROBOT_COLLISION_GROUP = 3
+
+
+def _tint_collision_geoms(spec: mujoco.MjSpec) -> None:
+    """The robot's collision meshes get the FR3's colours, so cameras may draw them instead."""
+    for geom in spec.geoms:
+        if geom.group == ROBOT_COLLISION_GROUP:
+            geom.rgba = [0.92, 0.92, 0.92, 1.0]
+
+
 def _add_gripper(spec: mujoco.MjSpec, arm: ArmAsset) -> tuple[str, ...]:
     hand = spec.body(arm.hand_body)
     if hand is None:
@@ -122,6 +133,7 @@ def _add_environment(spec: mujoco.MjSpec, task: BaseTaskConfig) -> None:
     spec.visual.global_.offwidth = 1920
     spec.visual.global_.offheight = 1080
     spec.visual.quality.shadowsize = 0  # shadows cost 5x per frame on llvmpipe (FACTS.md)
+    spec.visual.quality.offsamples = 0  # 4x MSAA costs a third of a CPU frame
     spec.visual.map.znear = 0.01
     li = task.lighting
     world.add_light(name="key", pos=[0.8, -0.6, 2.0], dir=[-0.3, 0.3, -1.0],
@@ -167,6 +179,7 @@ def build_scene(arm: ArmAsset, task: Task) -> tuple[mujoco.MjSpec, SceneHandles]
     """The task's full scene as an `MjSpec` (not compiled) and the names drivers need."""
     spec = _load_arm(arm)
     actuators = _configure_arm(spec, arm)
+    _tint_collision_geoms(spec)
     fingers = _add_gripper(spec, arm)
     _add_environment(spec, task.config)
     task.build(spec)

@@ -111,6 +111,10 @@ class CameraConfig(StrictModel):
     noise: SensorNoiseConfig = SensorNoiseConfig()
     # Real time only: how often the render thread may render (the rest are dropped frames).
     max_render_hz: Annotated[float, Field(gt=0, le=120)] = 10.0
+    # Which robot geometry the camera draws: "collision" meshes render 10-20x faster than the
+    # detailed "visual" ones on llvmpipe (2 vs 25-38 ms at 128 px) and look alike at policy
+    # resolution; objects and the table are the same in both.
+    detail: Literal["visual", "collision"] = "collision"
     # Per-episode camera pose shift (shifted suites): position and look-at point moved by up
     # to these distances [m], uniformly per axis, seeded by the episode.
     pos_jitter: Annotated[float, Field(ge=0, le=0.5)] = 0.0
@@ -129,6 +133,7 @@ class WristCameraConfig(StrictModel):
     latency_s: Annotated[float, Field(ge=0, le=1.0)] = 0.035
     noise: SensorNoiseConfig = SensorNoiseConfig()
     max_render_hz: Annotated[float, Field(gt=0, le=120)] = 10.0
+    detail: Literal["visual", "collision"] = "collision"
 
 
 class CamerasConfig(StrictModel):
