@@ -13,17 +13,23 @@ import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 
 from vlaconf.configs.loader import ConfigError
-from vlaconf.drivers.description import load_robot
-from vlaconf.runtime.config import load_loop_config
+from vlaconf.drivers.base import DriverError
+from vlaconf.drivers.description import RobotDescription, load_robot
+from vlaconf.policies.base import Policy
+from vlaconf.runtime.config import LoopConfig, load_loop_config
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec
 from vlaconf.runtime.loop import ControlLoop
-from vlaconf.runtime.sim_stack import POLICIES, build_hooks, build_policy, build_sim_stack
+from vlaconf.runtime.sim_stack import POLICIES, SimStack, build_hooks, build_policy, build_sim_stack
 from vlaconf.runtime.timing import CycleStats
-from vlaconf.sim.task_config import load_task
+from vlaconf.sim.task_config import BaseTaskConfig, load_task
+
+if TYPE_CHECKING:
+    from vlaconf.runtime.hw_stack import HwStack
 
 
 def parser() -> argparse.ArgumentParser:
@@ -41,6 +47,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=3, help="number of episodes (default 3)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the first episode; episode i uses seed+i (default 0)")
+    p.add_argument("--robot", default="sim", choices=("sim", "fr3"),
+                   help="sim: the in-process MuJoCo FR3 (default); fr3: a Franka over the libfranka "
+                        "protocol at --robot-ip (a real FR3, or `vlaconf-sim serve` for HIL); "
+                        "fr3 always runs on the wall clock")
+    p.add_argument("--robot-ip", default=None, help="the Franka's address (with --robot fr3)")
+    p.add_argument("--zenoh", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
+                   help="zenoh endpoint for camera frames and HIL status (with --robot fr3)")
+    p.add_argument("--no-hil", action="store_true",
+                   help="with --robot fr3: a real robot, no HIL server (success is unlabelled)")
     p.add_argument("--realtime", action="store_true",
                    help="run on the wall clock (physics on its own thread) instead of lockstep")
     p.add_argument("--policy", default="scripted", choices=POLICIES,
@@ -94,20 +109,35 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, float]:
     return out
 
 
+def _build(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConfig,
+           loop_cfg: LoopConfig) -> tuple[SimStack | HwStack, Policy]:
+    """The robot side (sim in-process, or the real driver over the libfranka protocol)."""
+    if args.robot == "sim":
+        stack = build_sim_stack(robot, task, loop_cfg, realtime=args.realtime)
+        return stack, build_policy(args.policy, stack, robot)
+    from vlaconf.runtime.hw_stack import build_hw_policy, build_hw_stack
+
+    hw = build_hw_stack(robot, task, loop_cfg, robot_ip=args.robot_ip, hil=not args.no_hil,
+                        zenoh_connect=[args.zenoh])
+    try:
+        return hw, build_hw_policy(args.policy, robot, task)
+    except BaseException:
+        hw.close()
+        raise
+
+
 async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]:
     robot = load_robot(args.robot_config)
     task = load_task(args.task, args.suite)
     loop_cfg = load_loop_config(args.loop_config)
-    stack = build_sim_stack(robot, task, loop_cfg, realtime=args.realtime)
-    policy = build_policy(args.policy, stack, robot)
+    stack, policy = _build(args, robot, task, loop_cfg)
     sinks = []
     if args.record is not None:
+        from vlaconf.runtime.collect import record_sizes
         from vlaconf.runtime.recorder import EpisodeRecorder
 
-        # Video is recorded at the render size: the stream's upscale adds no information.
-        sizes = {"scene": (task.cameras.scene.render_height, task.cameras.scene.render_width),
-                 "wrist": (task.cameras.wrist.render_height, task.cameras.wrist.render_width)}
-        cams = {c.name: sizes[c.name] for c in stack.cameras}
+        sizes = record_sizes(task)
+        cams = {c.name: sizes[c.name] for c in stack.cameras if c.name in sizes}
         sinks.append(EpisodeRecorder.open(args.record, cameras=cams, loop=loop_cfg,
                                           robot=robot.name))
     hooks = build_hooks(robot, loop_cfg, args.supervisor_config)
@@ -140,11 +170,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.episodes < 1:
         print("error: --episodes must be at least 1", file=sys.stderr)
         return 2
+    if (args.robot == "fr3") != (args.robot_ip is not None):
+        print("error: --robot fr3 needs --robot-ip, and --robot-ip needs --robot fr3",
+              file=sys.stderr)
+        return 2
     try:
         results = asyncio.run(run(args, console))
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)  # plain: one greppable line
         return 2
+    except DriverError as exc:  # connection failures, a faulted arm: nothing more was sent
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted; the arm was brought to rest", file=sys.stderr)
         return 1

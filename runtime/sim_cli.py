@@ -1,4 +1,8 @@
-"""`vlaconf-sim`: simulator tools. `collect` records scripted-expert demos.
+"""`vlaconf-sim`: simulator tools.
+
+- `collect` records scripted-expert demos;
+- `serve` starts franky-sim's FR3 with the task scene for `vlaconf-deploy --robot fr3` HIL
+  runs (its options: `vlaconf-sim serve --help`).
 
 Exit status: 0 on success, 2 for bad configuration or arguments, 1 otherwise.
 """
@@ -17,6 +21,8 @@ from vlaconf.runtime.collect import CollectJob, collect
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vlaconf-sim", description="Simulator tools.")
     sub = p.add_subparsers(dest="command", required=True)
+    sub.add_parser("serve", add_help=False,
+                   help="franky-sim FR3 with the task scene on 127.0.0.1 for --robot fr3 runs")
     c = sub.add_parser("collect", help="record scripted-expert demos in the dataset format",
                        description="Run the task's scripted expert on seeded lockstep episodes "
                        "and record them (LeRobotDataset v3 layout, docs/dataset.md). Seeds "
@@ -35,6 +41,11 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["serve"]:
+        from vlaconf.sim.hil_server import main as serve
+
+        return serve(argv[1:])
     args = parser().parse_args(argv)
     if args.episodes < 1 or args.workers < 1:
         print("error: --episodes and --workers must be at least 1", file=sys.stderr)

@@ -54,6 +54,8 @@ import numpy as np
 import numpy.typing as npt
 import zenoh
 
+from vlaconf.sim.l515_model import DEPTH_SCALE, to_z16
+from vlaconf.sim.scene import look_at_xyaxes
 from vlaconf.sim.scene_handles import SceneHandles
 from vlaconf.sim.task_base import Task
 from vlaconf.sim.task_config import BaseTaskConfig
@@ -63,8 +65,6 @@ log = logging.getLogger(__name__)
 
 FRAME_VERSION = 1
 STATUS_VERSION = 1
-DEPTH_SCALE = 0.00025  # [m per count] L515 Z16 units, as the in-process sim camera
-MIN_RANGE = 0.25  # [m] the L515's minimum range
 FLOOR_Z = -0.76  # [m] the in-process scene's floor; the table top is z = 0
 PHYSICS_DT = 0.001  # franky-sim's fixed timestep
 ROBOT_PREFIX = "robot0_"
@@ -151,25 +151,7 @@ def decode_frame(payload: bytes) -> DecodedFrame:
                         depth_scale=float(header["depth_scale"]), rgb=rgb.copy(), depth=depth)
 
 
-def to_z16(depth_m: np.ndarray) -> npt.NDArray[np.uint16]:
-    counts = np.round(depth_m / DEPTH_SCALE)
-    valid = (depth_m >= MIN_RANGE) & (counts <= np.iinfo(np.uint16).max)
-    out: npt.NDArray[np.uint16] = np.where(valid, counts, 0).astype(np.uint16)
-    return out
-
-
 # --- scene ----------------------------------------------------------------------------
-
-
-def _look_at_xyaxes(pos: Sequence[float], lookat: Sequence[float]) -> list[float]:
-    forward = np.asarray(lookat, dtype=float) - np.asarray(pos, dtype=float)
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    if np.linalg.norm(right) < 1e-6:
-        right = np.cross(forward, [1.0, 0.0, 0.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
-    return [*right.tolist(), *up.tolist()]
 
 
 def task_scene_xml(task: Task) -> ET.Element:
@@ -185,7 +167,7 @@ def task_scene_xml(task: Task) -> ET.Element:
     s = cfg.cameras.scene
     if s.enabled:
         spec.worldbody.add_camera(name=SCENE_CAMERA, pos=s.pos, fovy=s.fovy_deg,
-                                  xyaxes=_look_at_xyaxes(s.pos, s.lookat))
+                                  xyaxes=look_at_xyaxes(s.pos, s.lookat))
     spec.compile()
     return ET.fromstring(spec.to_xml())
 

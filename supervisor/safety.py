@@ -239,15 +239,26 @@ class CommandLike(Protocol):
     """The fields of the runtime's `Command` the filter reads (a frozen dataclass)."""
 
     __dataclass_fields__: ClassVar[dict[str, Any]]
-    q: FloatArray | None
-    gripper: float | None
-    source: str
+
+    @property
+    def q(self) -> FloatArray | None: ...
+
+    @property
+    def gripper(self) -> float | None: ...
+
+    @property
+    def source(self) -> str: ...
 
 
 class ObservationLike(Protocol):
-    q: FloatArray
-    dq: FloatArray
-    step: int
+    @property
+    def q(self) -> FloatArray: ...
+
+    @property
+    def dq(self) -> FloatArray: ...
+
+    @property
+    def step(self) -> int: ...
 
 
 C = TypeVar("C", bound=CommandLike)
