@@ -41,15 +41,19 @@ cooker:
   y_range: [-0.24, -0.16]
   yaw_range: [-0.3, 0.3]
 cameras:
-  # As cup_on_table: the L515 on a tripod across the table, 10 fps to spare the CPU.
+  # The L515 on its tripod across the table (see cup_on_table.yaml): 1280 x 720 at 30 fps,
+  # rendered at 320 x 180 and resized.
   scene:
     pos: [1.35, 0.0, 0.65]
     lookat: [0.45, 0.0, 0.05]
     fovy_deg: 43.0
-    width: 320
-    height: 180
+    width: 1280
+    height: 720
+    render_width: 320
+    render_height: 180
     depth: true
-    fps: 10.0
+    fps: 30.0
+    latency_s: 0.035
   wrist:
     enabled: false
 success:

@@ -10,7 +10,7 @@ import pytest
 from vlaconf.configs.loader import ConfigError
 from vlaconf.drivers.description import load_robot
 from vlaconf.sim.task_config import CupOnTableConfig, load_task
-from vlaconf.sim.tasks import STANDARD_SUITE, suite_names
+from vlaconf.sim.tasks import STANDARD_SUITE, suite_names, task_names
 from vlaconf.sim.world import SimWorld
 
 FAMILIES = {"camera_pose", "lighting", "background", "robot_init", "layout", "sensor_noise",
@@ -21,11 +21,15 @@ def world(suite: str) -> SimWorld:
     return SimWorld(load_robot("fr3").sim_asset(), load_task("cup_on_table", suite))
 
 
-def test_every_family_is_a_named_suite() -> None:
-    names = suite_names("cup_on_table")
+@pytest.mark.parametrize("task", task_names())
+def test_every_family_is_a_named_suite_of_every_task(task: str) -> None:
+    names = suite_names(task)
     assert names[0] == STANDARD_SUITE and set(names[1:]) == FAMILIES
-    for name in names:
-        assert load_task("cup_on_table", name).name == "cup_on_table"
+    std = load_task(task).model_dump()
+    for name in names[1:]:
+        shifted = load_task(task, name)
+        assert shifted.name == task
+        assert shifted.model_dump() != std, f"{task}/{name} changes nothing"
 
 
 def test_unknown_suite_lists_the_known_ones() -> None:

@@ -1,0 +1,3 @@
+# Instruction paraphrases: each episode gets one of the task's paraphrases instead of its
+# canonical instruction.
+instruction_mode: paraphrase
