@@ -1,0 +1,127 @@
+"""Built-in VLA: inference latency of one chunk on one thread, and closed-loop success in sim.
+
+    python bench/policy.py [--checkpoint CKPT] [--episodes 50] [--seed 0] [--tasks T ...]
+                           [--flow-steps 10] [--iters 200] [--no-episodes]
+
+Prints `policy_infer_p50_ms=`, `policy_infer_p99_ms=` (one `infer` call: 1280x720 frame
+resize, trunk once, `--flow-steps` Euler steps, de-normalisation; batch 1, one torch
+thread) and, with a checkpoint, `policy_success_rate_<task>=<x>` over seeded lockstep
+episodes of the standard suite through the real control loop (one line per task the
+checkpoint was trained on, or `--tasks`). Without a checkpoint the latency is measured on
+the default-size model with random weights (same cost) and no episodes are run.
+The issue's target band is 50-90 % per task; a rate outside it is printed as measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.progress import Progress
+
+from vlaconf.policies.base import Observation
+from vlaconf.policies.builtin_vla import BuiltinVLA
+from vlaconf.policies.vla_checkpoint import VLACheckpoint, load
+from vlaconf.policies.vla_data import Normaliser
+from vlaconf.policies.vla_model import VLAConfig, VLAModel
+from vlaconf.policies.vla_vocab import Vocab
+
+
+def _random_checkpoint() -> VLACheckpoint:
+    cfg = VLAConfig()
+    z8, o8 = np.zeros(8, np.float32), np.ones(8, np.float32)
+    norm = Normaliser(state_mean=z8, state_std=o8, action_mean=np.zeros((cfg.chunk, 8), np.float32),
+                      action_std=np.full((cfg.chunk, 8), 0.01, np.float32),
+                      action_low=z8 - 3, action_high=o8 + 2)
+    torch.manual_seed(0)
+    return VLACheckpoint(model=VLAModel(cfg).eval(), vocab=Vocab.from_tasks(), norm=norm,
+                         camera="observation.images.scene", record_size=(320, 180),
+                         control_hz=15.0)
+
+
+def bench_infer(ckpt: VLACheckpoint, flow_steps: int, iters: int) -> tuple[float, float]:
+    policy = BuiltinVLA(ckpt, flow_steps=flow_steps, threads=1)
+    policy.reset(instruction="put the cup on the black area of the table", seed=0)
+    rng = np.random.default_rng(0)
+    obs = Observation(q=np.array([0, -0.785, 0, -2.356, 0, 1.571, 0.785]), dq=np.zeros(7),
+                      gripper_width=0.08, gripper_command=0.0, instruction="", step=0,
+                      timestamp=0.0,
+                      images={"scene": rng.integers(0, 255, (720, 1280, 3), dtype=np.uint8)})
+    times = []
+    for i in range(iters + 10):
+        t0 = time.perf_counter()
+        policy.infer(obs)
+        if i >= 10:
+            times.append((time.perf_counter() - t0) * 1e3)
+    return float(np.percentile(times, 50)), float(np.percentile(times, 99))
+
+
+def run_task(ckpt: VLACheckpoint, task_name: str, episodes: int, seed: int,
+             flow_steps: int) -> tuple[float, list[int]]:
+    from vlaconf.drivers.description import load_robot
+    from vlaconf.runtime.config import LoopConfig
+    from vlaconf.runtime.episode import EpisodeSpec
+    from vlaconf.runtime.loop import ControlLoop
+    from vlaconf.runtime.sim_stack import build_sim_stack
+    from vlaconf.sim.task_config import load_task
+
+    robot, task = load_robot("fr3"), load_task(task_name)
+    cfg = LoopConfig()
+    stack = build_sim_stack(robot, task, cfg, realtime=False)
+    policy = BuiltinVLA(ckpt, flow_steps=flow_steps, threads=1)
+    loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
+                       policy=policy, clock=stack.clock, env=stack.env, config=cfg)
+    failed: list[int] = []
+    try:
+        with Progress(transient=True) as bar:
+            job = bar.add_task(f"{task_name} builtin VLA", total=episodes)
+            for i in range(episodes):
+                spec = EpisodeSpec(index=i, seed=seed + i, task=task.name,
+                                   instruction=task.instruction_for(seed + i),
+                                   start_pose=robot.home, time_limit_s=task.time_limit_s)
+                result = asyncio.run(loop.run_episode(spec))
+                if not result.success:
+                    failed.append(seed + i)
+                bar.advance(job)
+    finally:
+        loop.close()
+        stack.close()
+    return 1.0 - len(failed) / episodes, failed
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--checkpoint", type=Path, default=None)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tasks", nargs="*", default=None)
+    p.add_argument("--flow-steps", type=int, default=10)
+    p.add_argument("--iters", type=int, default=200)
+    p.add_argument("--no-episodes", action="store_true")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    ckpt = load(args.checkpoint) if args.checkpoint else _random_checkpoint()
+    p50, p99 = bench_infer(ckpt, args.flow_steps, args.iters)
+    print(f"policy_infer_p50_ms={p50:.2f}")
+    print(f"policy_infer_p99_ms={p99:.2f}")
+    print(f"# one chunk (16x8), {args.flow_steps} Euler steps, 1 thread, {args.iters} calls, "
+          f"{'checkpoint ' + str(args.checkpoint) if args.checkpoint else 'random weights'}")
+    if args.checkpoint is None or args.no_episodes:
+        return
+    tasks = args.tasks or list(ckpt.train.get("tasks", []))
+    for name in tasks:
+        t0 = time.perf_counter()
+        rate, failed = run_task(ckpt, name, args.episodes, args.seed, args.flow_steps)
+        print(f"policy_success_rate_{name}={rate:.3f}")
+        band = "inside" if 0.5 <= rate <= 0.9 else "OUTSIDE"
+        print(f"# {name}: {args.episodes} episodes from seed {args.seed} in "
+              f"{time.perf_counter() - t0:.1f} s, {band} the 50-90 % target band; "
+              f"failed seeds: {failed or 'none'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,84 @@
+"""`BuiltinVLA`: the project's own flow-matching VLA as a `Policy`.
+
+Per chunk: one trunk pass over [64 visual | 16 language | 1 proprio] tokens, then
+`flow_steps` Euler steps of the MLP head (the trunk is not re-run). The `FeatureTap` is
+read from that same trunk pass at the checkpoint's `tap_layer`: visual (64, D) and
+language (16, D) token states, float32, with the language validity mask.
+
+Image path: the scene camera frame (e.g. 1280x720 in sim) is first area-resized to the
+size the demos were recorded at (320x180), then to S x S, so inference sees what the
+training frames went through (minus the video codec).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from vlaconf.confidence.tap import FeatureTap
+
+from .base import Observation, PolicyMetadata, PolicyOutput
+from .vla_checkpoint import VLACheckpoint, load
+from .vla_data import resize
+
+
+class BuiltinVLA:
+    """checkpoint: path or loaded checkpoint; flow_steps: Euler steps per chunk;
+    threads: torch intra-op threads to set (None = leave torch's setting)."""
+
+    def __init__(self, checkpoint: str | Path | VLACheckpoint, *, flow_steps: int = 10,
+                 threads: int | None = None):
+        if flow_steps < 1:
+            raise ValueError(f"flow_steps must be >= 1, got {flow_steps}")
+        self.ckpt = checkpoint if isinstance(checkpoint, VLACheckpoint) else load(checkpoint)
+        self.model = self.ckpt.model.eval()
+        self.cfg = self.model.cfg
+        self.flow_steps = flow_steps
+        if threads is not None:
+            torch.set_num_threads(threads)
+        self.camera = self.ckpt.camera.removeprefix("observation.images.")
+        self._gen = torch.Generator().manual_seed(0)
+        self._words = torch.zeros(1, self.cfg.max_words, dtype=torch.int64)
+        self._mask = torch.zeros(1, self.cfg.max_words, dtype=torch.bool)
+        self.reset(instruction="", seed=0)
+
+    @property
+    def metadata(self) -> PolicyMetadata:
+        return PolicyMetadata(name="builtin-vla", chunk=self.cfg.chunk,
+                              control_hz=self.ckpt.control_hz, uses_images=True)
+
+    def reset(self, *, instruction: str, seed: int) -> None:
+        """Tokenise the instruction and reseed the flow noise (same seed, same chunks)."""
+        words, mask = self.ckpt.vocab.encode(instruction, self.cfg.max_words)
+        self._words = torch.from_numpy(words)[None]
+        self._mask = torch.from_numpy(mask)[None]
+        self._gen = torch.Generator().manual_seed(int(seed))
+
+    def _image(self, obs: Observation) -> torch.Tensor:
+        if self.camera not in obs.images:
+            raise ValueError(f"BuiltinVLA needs camera {self.camera!r} in Observation.images "
+                             f"(have {sorted(obs.images)})")
+        frame = obs.images[self.camera]
+        w, h = self.ckpt.record_size
+        if frame.shape[0] > h and frame.shape[1] > w:
+            frame = np.asarray(cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA), np.uint8)
+        img = resize(frame, self.cfg.image_size)
+        return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 255.0
+
+    @torch.inference_mode()
+    def infer(self, obs: Observation) -> PolicyOutput:
+        """actions (H, 8): absolute joint targets [rad] and gripper closure in [0, 1],
+        clipped to the demos' joint range (plus a 0.05 rad margin)."""
+        state = obs.state
+        s = torch.from_numpy(self.ckpt.norm.norm_state(state))[None]
+        out = self.model.trunk(self._image(obs), self._words, self._mask, s)
+        normed = self.model.sample(out.context, self.flow_steps, generator=self._gen)
+        actions = self.ckpt.norm.absolute(normed[0].numpy(), state)
+        tap = FeatureTap(visual=out.visual[0].float().numpy().copy(), visual_mask=None,
+                         language=out.language[0].float().numpy().copy(),
+                         language_mask=out.language_mask[0].numpy().copy(),
+                         layer=self.cfg.tap_layer)
+        return PolicyOutput(actions=actions, features=tap)

@@ -1,0 +1,180 @@
+"""Checkpoints of the built-in VLA: one safetensors file whose metadata holds a JSON header.
+
+Header (JSON string under metadata key "vlaconf"):
+  format: "vlaconf-vla"; format_version: 1; model: every `VLAConfig` field;
+  vocab: the word list (ids in order); normalisation: `Normaliser` fields;
+  camera: the dataset video key the model was trained on; record_size: [W, H] frames were
+  stored at before the resize to image_size; control_hz; train: provenance (command, seed,
+  demos, steps, samples, minutes).
+Tensors: the `VLAModel` state dict (float32).
+Training state for `--resume` lives beside it in `<ckpt>.train.safetensors` (AdamW moments
+under "exp_avg/<param>", "exp_avg_sq/<param>", header {"step", "samples", "elapsed_s"}).
+Every load error names the field (header key or tensor name) that is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from .vla_data import Normaliser
+from .vla_model import VLAConfig, VLAModel
+from .vla_vocab import Vocab
+
+FORMAT = "vlaconf-vla"
+FORMAT_VERSION = 1
+_META_KEY = "vlaconf"
+
+
+class VLACheckpointError(ValueError):
+    """A checkpoint that cannot be loaded; the message names the offending field."""
+
+
+@dataclass
+class VLACheckpoint:
+    model: VLAModel
+    vocab: Vocab
+    norm: Normaliser
+    camera: str
+    record_size: tuple[int, int]
+    control_hz: float
+    train: dict[str, Any] = field(default_factory=dict)
+
+
+def save(ckpt: VLACheckpoint, path: str | Path) -> None:
+    """Write atomically (temporary file, then rename)."""
+    path = Path(path)
+    header = {"format": FORMAT, "format_version": FORMAT_VERSION,
+              "model": ckpt.model.cfg.to_json(), "vocab": ckpt.vocab.words,
+              "normalisation": ckpt.norm.to_json(), "camera": ckpt.camera,
+              "record_size": list(ckpt.record_size), "control_hz": ckpt.control_hz,
+              "train": ckpt.train}
+    state = {k: v.detach().float().contiguous().clone()
+             for k, v in ckpt.model.state_dict().items()}
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(state, str(tmp), metadata={_META_KEY: json.dumps(header)})
+    tmp.replace(path)
+
+
+def _header(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    if not path.is_file():
+        raise VLACheckpointError(f"{path}: field '<file>': does not exist")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+    except Exception as exc:  # safetensors raises its own error types for a bad file
+        raise VLACheckpointError(f"{path}: field '<file>': not a safetensors file ({exc})"
+                                 ) from exc
+    if _META_KEY not in meta:
+        raise VLACheckpointError(f"{path}: field 'metadata.{_META_KEY}': missing")
+    try:
+        header = json.loads(meta[_META_KEY])
+    except json.JSONDecodeError as exc:
+        raise VLACheckpointError(f"{path}: field 'metadata.{_META_KEY}': bad JSON") from exc
+    if not isinstance(header, dict):
+        raise VLACheckpointError(f"{path}: field 'metadata.{_META_KEY}': not an object")
+    return header, tensors
+
+
+def _need(header: dict[str, Any], name: str, path: Path) -> Any:
+    if name not in header:
+        raise VLACheckpointError(f"{path}: field {name!r}: missing")
+    return header[name]
+
+
+def load(path: str | Path) -> VLACheckpoint:
+    """Read and validate a checkpoint; the model is returned in eval mode."""
+    path = Path(path)
+    header, tensors = _header(path)
+    if _need(header, "format", path) != FORMAT:
+        raise VLACheckpointError(f"{path}: field 'format': {header['format']!r}, "
+                                 f"expected {FORMAT!r}")
+    if _need(header, "format_version", path) != FORMAT_VERSION:
+        raise VLACheckpointError(f"{path}: field 'format_version': "
+                                 f"{header['format_version']!r}, expected {FORMAT_VERSION}")
+    try:
+        cfg = VLAConfig.from_json(_need(header, "model", path))
+    except (TypeError, ValueError) as exc:
+        raise VLACheckpointError(f"{path}: field 'model': {exc}") from exc
+    try:
+        vocab = Vocab(list(_need(header, "vocab", path)))
+    except ValueError as exc:
+        raise VLACheckpointError(f"{path}: field 'vocab': {exc}") from exc
+    if len(vocab) > cfg.vocab_size:
+        raise VLACheckpointError(f"{path}: field 'vocab': {len(vocab)} words, model.vocab_size "
+                                 f"is {cfg.vocab_size}")
+    try:
+        norm = Normaliser.from_json(_need(header, "normalisation", path), cfg.chunk)
+    except ValueError as exc:
+        raise VLACheckpointError(f"{path}: {exc}") from exc
+    record = _need(header, "record_size", path)
+    if not (isinstance(record, list) and len(record) == 2):
+        raise VLACheckpointError(f"{path}: field 'record_size': {record!r}, expected [W, H]")
+    model = VLAModel(cfg)
+    expected = model.state_dict()
+    for name, ref in expected.items():
+        if name not in tensors:
+            raise VLACheckpointError(f"{path}: field 'tensor {name}': missing")
+        if tensors[name].shape != ref.shape:
+            raise VLACheckpointError(f"{path}: field 'tensor {name}': shape "
+                                     f"{tuple(tensors[name].shape)}, expected {tuple(ref.shape)}")
+        if not torch.isfinite(tensors[name]).all():
+            raise VLACheckpointError(f"{path}: field 'tensor {name}': non-finite values")
+    extra = sorted(set(tensors) - set(expected))
+    if extra:
+        raise VLACheckpointError(f"{path}: field 'tensor {extra[0]}': unexpected")
+    model.load_state_dict(tensors)
+    model.eval()
+    return VLACheckpoint(model=model, vocab=vocab, norm=norm,
+                         camera=str(_need(header, "camera", path)),
+                         record_size=(int(record[0]), int(record[1])),
+                         control_hz=float(_need(header, "control_hz", path)),
+                         train=dict(header.get("train", {})))
+
+
+def train_state_path(path: str | Path) -> Path:
+    path = Path(path)
+    return path.with_name(path.name + ".train.safetensors")
+
+
+def save_train_state(path: str | Path, opt: torch.optim.AdamW, model: VLAModel,
+                     progress: dict[str, Any]) -> None:
+    """AdamW moments of every parameter, by parameter name, plus `progress` as the header."""
+    names = {id(p): n for n, p in model.named_parameters()}
+    tensors: dict[str, torch.Tensor] = {}
+    for group in opt.param_groups:
+        for p in group["params"]:
+            st = opt.state.get(p, {})
+            for key in ("exp_avg", "exp_avg_sq"):
+                if key in st:
+                    tensors[f"{key}/{names[id(p)]}"] = st[key].detach().contiguous().clone()
+            if "step" in st:
+                progress = {**progress, "adam_step": float(st["step"])}
+    out = train_state_path(path)
+    tmp = out.with_name(out.name + ".tmp")
+    save_file(tensors, str(tmp), metadata={_META_KEY: json.dumps(progress)})
+    tmp.replace(out)
+
+
+def load_train_state(path: str | Path, opt: torch.optim.AdamW, model: VLAModel
+                     ) -> dict[str, Any]:
+    """Restore AdamW moments saved by `save_train_state`; returns the progress header."""
+    src = train_state_path(path)
+    progress, tensors = _header(src)
+    step = torch.tensor(float(progress.get("adam_step", 0.0)))
+    for name, p in model.named_parameters():
+        for key in ("exp_avg", "exp_avg_sq"):
+            t = tensors.get(f"{key}/{name}")
+            if t is None or t.shape != p.shape:
+                raise VLACheckpointError(f"{src}: field 'tensor {key}/{name}': missing or "
+                                         f"wrong shape")
+        opt.state[p] = {"step": step.clone(), "exp_avg": tensors[f"exp_avg/{name}"].clone(),
+                        "exp_avg_sq": tensors[f"exp_avg_sq/{name}"].clone()}
+    return progress

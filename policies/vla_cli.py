@@ -1,0 +1,76 @@
+"""`vlaconf-policy`: train and inspect the built-in VLA.
+
+    python -m vlaconf.policies.vla_cli train --demos DIR [DIR ...] --out CKPT [--minutes M]
+        [--resume] [--seed S] [--batch B] [--no-bf16] [--max-steps N] [--threads T]
+    python -m vlaconf.policies.vla_cli info CKPT
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from .vla_checkpoint import VLACheckpointError, load
+from .vla_data import DemoFormatError
+from .vla_model import VLAConfig
+from .vla_train import TrainConfig, train
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="vlaconf-policy", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train", help="train the built-in VLA on recorded demos")
+    t.add_argument("--demos", type=Path, nargs="+", required=True, help="dataset directories")
+    t.add_argument("--out", type=Path, required=True, help="checkpoint path (.safetensors)")
+    t.add_argument("--minutes", type=float, default=20.0, help="wall-clock budget [min]")
+    t.add_argument("--max-steps", type=int, default=None, help="stop after N optimiser steps")
+    t.add_argument("--resume", action="store_true", help="continue from --out and its state")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--batch", type=int, default=64)
+    t.add_argument("--lr", type=float, default=3e-4)
+    t.add_argument("--no-bf16", action="store_true", help="train in fp32")
+    t.add_argument("--tap-layer", type=int, default=None, help="trunk layer of the FeatureTap")
+    t.add_argument("--max-episodes", type=int, default=None, help="use at most N episodes")
+    t.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    i = sub.add_parser("info", help="print a checkpoint's header")
+    i.add_argument("checkpoint", type=Path)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.cmd == "info":
+            ck = load(args.checkpoint)
+            n = sum(p.numel() for p in ck.model.parameters())
+            print(json.dumps({"model": ck.model.cfg.to_json(), "parameters": n,
+                              "vocab_words": len(ck.vocab), "camera": ck.camera,
+                              "train": ck.train}, indent=2))
+            return 0
+        if args.threads is not None:
+            torch.set_num_threads(args.threads)
+        model = VLAConfig() if args.tap_layer is None else replace(VLAConfig(),
+                                                                   tap_layer=args.tap_layer)
+        cfg = TrainConfig(minutes=args.minutes, max_steps=args.max_steps, batch=args.batch,
+                          lr=args.lr, bf16=not args.no_bf16, seed=args.seed,
+                          max_episodes=args.max_episodes, model=model)
+        command = shlex.join(["vlaconf-policy", *(sys.argv[1:] if argv is None else argv)])
+        res = train(list(args.demos), args.out, cfg, resume=args.resume, command=command)
+    except (VLACheckpointError, DemoFormatError, ValueError) as exc:
+        print(f"vlaconf-policy: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"train_steps={res.steps} train_samples={res.samples} "
+          f"train_samples_per_s={res.samples_per_s:.1f} loss_first={res.first_loss:.4f} "
+          f"loss_last={res.last_loss:.4f} checkpoint={res.checkpoint}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

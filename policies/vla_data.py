@@ -1,0 +1,248 @@
+"""Training data of the built-in VLA, read straight from recorded demos (docs/dataset.md).
+
+The LeRobot v3 layout is read with pyarrow (meta/episodes, data/ parquet) and PyAV
+(videos/ mp4): `policies/` must not import `runtime/`. Frames are resized to
+S x S (INTER_AREA) once at load time and kept as uint8 in memory
+(S = 128: 48 KiB a frame, about 0.5 GB for 10^4 steps).
+
+Rows from the first non-finite state or action on (the final 'hold' row of a recording
+has a NaN action) are dropped. Targets: for the observation at step i, the chunk rows
+k = 0..H-1 are the recorded actions at steps i + k (the last action repeated past the episode end, flagged
+invalid). Joint columns are stored relative to the observed joints q_i (delta, rad),
+the gripper column as is (closure in [0, 1]); everything is then normalised per
+(row, column) with the statistics kept in `Normaliser`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import av
+import cv2
+import numpy as np
+import numpy.typing as npt
+import pyarrow.parquet as pq
+import torch
+
+from .vla_vocab import Vocab
+
+SCENE_KEY = "observation.images.scene"
+F32 = npt.NDArray[np.float32]
+
+
+class DemoFormatError(ValueError):
+    """A demo directory the loader cannot read; the message names the file and field."""
+
+
+def resize(frame: npt.NDArray[np.uint8], size: int) -> npt.NDArray[np.uint8]:
+    """(H, W, 3) uint8 -> (size, size, 3) uint8 (area interpolation, aspect not kept)."""
+    if frame.shape[:2] == (size, size):
+        return frame
+    out = cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA)
+    return np.asarray(out, dtype=np.uint8)
+
+
+@dataclass
+class DemoSet:
+    """Every step of every used episode, concatenated.
+
+    frames (N, S, S, 3) uint8; state (N, 8) f32 [rad x7, m]; action (N, 8) f32 absolute
+    [rad x7, closure]; episode_end (N,) int64: exclusive end index of the step's episode;
+    instruction (N,) index into `instructions`; tasks: task name per episode.
+    """
+
+    frames: npt.NDArray[np.uint8]
+    state: F32
+    action: F32
+    episode_end: npt.NDArray[np.int64]
+    instruction: npt.NDArray[np.int64]
+    instructions: list[str]
+    tasks: list[str]
+
+    def __len__(self) -> int:
+        return len(self.state)
+
+    def chunk_indices(self, horizon: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+        """(N, H) step indices of each step's action chunk and (N, H) validity."""
+        raw = np.arange(len(self))[:, None] + np.arange(horizon)[None, :]
+        last = self.episode_end[:, None] - 1
+        return np.minimum(raw, last), raw <= last
+
+
+def _col(table: Any, name: str, path: Path) -> list[Any]:
+    if name not in table.column_names:
+        raise DemoFormatError(f"{path}: field {name!r}: column missing")
+    values: list[Any] = table.column(name).to_pylist()
+    return values
+
+
+def _decode(path: Path, size: int) -> npt.NDArray[np.uint8]:
+    try:
+        with av.open(str(path)) as container:
+            frames = [resize(np.asarray(f.to_ndarray(format="rgb24"), np.uint8), size)
+                      for f in container.decode(video=0)]
+    except (av.FFmpegError, OSError) as exc:
+        raise DemoFormatError(f"{path}: field '<file>': not a decodable video ({exc})") from exc
+    return np.stack(frames) if frames else np.zeros((0, size, size, 3), np.uint8)
+
+
+def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
+               max_episodes: int | None = None) -> DemoSet:
+    """Successful (or unlabelled, uninterrupted) episodes of every dataset in `roots`."""
+    frames, states, actions, ends, instr = [], [], [], [], []
+    instructions: list[str] = []
+    tasks: list[str] = []
+    total = 0
+    for root in roots:
+        info_path = root / "meta" / "info.json"
+        if not info_path.is_file():
+            raise DemoFormatError(f"{info_path}: field '<file>': missing (not a dataset?)")
+        info = json.loads(info_path.read_text())
+        if camera not in info.get("features", {}):
+            raise DemoFormatError(f"{info_path}: field 'features.{camera}': missing")
+        ep_files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        for ep_path in ep_files:
+            table = pq.read_table(ep_path)
+            rows = zip(_col(table, "episode_index", ep_path), _col(table, "length", ep_path),
+                       _col(table, "instruction", ep_path), _col(table, "task_name", ep_path),
+                       _col(table, "success", ep_path), _col(table, "interrupted", ep_path),
+                       strict=True)
+            for index, length, text, task, success, interrupted in rows:
+                if success is False or interrupted or length < 2:
+                    continue
+                if max_episodes is not None and len(tasks) >= max_episodes:
+                    break
+                chunk, file = index // info["chunks_size"], index % info["chunks_size"]
+                data_path = root / info["data_path"].format(chunk_index=chunk, file_index=file)
+                video_path = root / info["video_path"].format(
+                    video_key=camera, chunk_index=chunk, file_index=file)
+                steps = pq.read_table(data_path, columns=["observation.state", "action"])
+                s = np.asarray(steps.column("observation.state").to_pylist(), np.float32)
+                a = np.asarray(steps.column("action").to_pylist(), np.float32)
+                f = _decode(video_path, image_size)
+                if not (len(s) == len(a) == len(f) == length):
+                    raise DemoFormatError(f"{data_path}: field '<rows>': {len(s)} steps, "
+                                          f"{len(f)} frames, metadata says {length}")
+                # A recording ends on a 'hold' row whose action is NaN (no command): cut the
+                # episode at its first non-finite row.
+                bad = ~(np.isfinite(s).all(1) & np.isfinite(a).all(1))
+                n = int(np.argmax(bad)) if bad.any() else length
+                if n < 2:
+                    continue
+                s, a, f, length = s[:n], a[:n], f[:n], n
+                if text not in instructions:
+                    instructions.append(text)
+                total += length
+                frames.append(f)
+                states.append(s)
+                actions.append(a)
+                ends.append(np.full(length, total, np.int64))
+                instr.append(np.full(length, instructions.index(text), np.int64))
+                tasks.append(task)
+    if not tasks:
+        raise DemoFormatError(f"{', '.join(map(str, roots))}: field 'episodes': no usable "
+                              "episode (successful and not interrupted)")
+    return DemoSet(frames=np.concatenate(frames), state=np.concatenate(states),
+                   action=np.concatenate(actions), episode_end=np.concatenate(ends),
+                   instruction=np.concatenate(instr), instructions=instructions, tasks=tasks)
+
+
+@dataclass(frozen=True)
+class Normaliser:
+    """state_mean/std (8,); action_mean/std (H, 8) of the chunk targets (joint deltas,
+    gripper absolute); action_low/high (8,) absolute bounds the policy clips to."""
+
+    state_mean: F32
+    state_std: F32
+    action_mean: F32
+    action_std: F32
+    action_low: F32
+    action_high: F32
+
+    @classmethod
+    def fit(cls, demos: DemoSet, horizon: int, margin: float = 0.05) -> Normaliser:
+        idx, _ = demos.chunk_indices(horizon)
+        target = chunk_targets(demos.state, demos.action[idx])
+        low = demos.action.min(0) - margin
+        high = demos.action.max(0) + margin
+        low[7], high[7] = 0.0, 1.0
+        return cls(state_mean=demos.state.mean(0), state_std=demos.state.std(0) + 1e-3,
+                   action_mean=target.mean(0), action_std=target.std(0) + 1e-3,
+                   action_low=low.astype(np.float32), action_high=high.astype(np.float32))
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: np.asarray(getattr(self, k)).tolist() for k in self.__dataclass_fields__}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any], horizon: int) -> Normaliser:
+        shapes = {"state_mean": (8,), "state_std": (8,), "action_mean": (horizon, 8),
+                  "action_std": (horizon, 8), "action_low": (8,), "action_high": (8,)}
+        out = {}
+        for name, shape in shapes.items():
+            if name not in d:
+                raise ValueError(f"field 'normalisation.{name}': missing")
+            arr = np.asarray(d[name], dtype=np.float32)
+            if arr.shape != shape or not np.isfinite(arr).all():
+                raise ValueError(f"field 'normalisation.{name}': shape {arr.shape} "
+                                 f"(want {shape}) or non-finite values")
+            out[name] = arr
+        return cls(**out)
+
+    def norm_state(self, state: F32) -> F32:
+        out: F32 = ((state - self.state_mean) / self.state_std).astype(np.float32)
+        return out
+
+    def norm_actions(self, target: F32) -> F32:
+        out: F32 = ((target - self.action_mean) / self.action_std).astype(np.float32)
+        return out
+
+    def absolute(self, normed: F32, state: F32) -> npt.NDArray[np.float64]:
+        """(..., H, 8) normalised chunk + (..., 8) observed state -> absolute, clipped."""
+        target = normed * self.action_std + self.action_mean
+        out = target.astype(np.float64)
+        out[..., :7] += state[..., None, :7]
+        return np.clip(out, self.action_low, self.action_high)
+
+
+def chunk_targets(state: F32, chunk: F32) -> F32:
+    """state (N, 8), absolute chunk (N, H, 8) -> targets: joint deltas, gripper as is."""
+    out = chunk.copy()
+    out[..., :7] -= state[:, None, :7]
+    return out
+
+
+class Batcher:
+    """Turns step indices into model tensors (see `VLAModel.loss` for the shapes)."""
+
+    def __init__(self, demos: DemoSet, norm: Normaliser, vocab: Vocab, *, horizon: int,
+                 max_words: int, shift: int = 4):
+        self.demos, self.norm, self.horizon, self.shift = demos, norm, horizon, shift
+        self.chunk_idx, self.valid = demos.chunk_indices(horizon)
+        enc = [vocab.encode(t, max_words) for t in demos.instructions]
+        self.words = np.stack([e[0] for e in enc])
+        self.word_mask = np.stack([e[1] for e in enc])
+
+    def batch(self, idx: npt.NDArray[np.int64], rng: np.random.Generator | None
+              ) -> dict[str, torch.Tensor]:
+        """rng given: random +-`shift` pixel translation per sample (edge padding)."""
+        d = self.demos
+        img = d.frames[idx]
+        if rng is not None and self.shift:
+            s, n = self.shift, img.shape[1]
+            padded = np.pad(img, ((0, 0), (s, s), (s, s), (0, 0)), mode="edge")
+            off = rng.integers(0, 2 * s + 1, size=(len(idx), 2))
+            img = np.stack([p[y: y + n, x: x + n] for p, (y, x) in zip(padded, off, strict=True)])
+        state = d.state[idx]
+        target = chunk_targets(state, d.action[self.chunk_idx[idx]])
+        ins = d.instruction[idx]
+        return {
+            "image": torch.from_numpy(img).permute(0, 3, 1, 2).float().div_(255.0),
+            "words": torch.from_numpy(self.words[ins]),
+            "word_mask": torch.from_numpy(self.word_mask[ins]),
+            "state": torch.from_numpy(self.norm.norm_state(state)),
+            "actions": torch.from_numpy(self.norm.norm_actions(target)),
+            "action_valid": torch.from_numpy(self.valid[idx]),
+        }

@@ -1,0 +1,147 @@
+"""Training loop of the built-in VLA: time-bounded behaviour cloning with flow matching.
+
+AdamW (linear warm-up, then constant), gradient clipping at 1, optional bf16 autocast
+on CPU (FACTS.md: about 1.9x the fp32 rate on this CPU), random +-4 px image shifts. A
+checkpoint plus its training state (`vla_checkpoint`) is written every `save_every_s`
+and at the end, so `resume=True` continues an interrupted or extended run.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from . import vla_checkpoint as ck
+from .vla_data import SCENE_KEY, Batcher, Normaliser, load_demos
+from .vla_model import VLAConfig, VLAModel
+from .vla_vocab import Vocab
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """minutes: wall-clock budget [min] (None = until max_steps); batch: samples per step;
+    lr: peak AdamW learning rate; bf16: autocast on CPU; record_size: (W, H) the demo
+    frames were recorded at (only used for inference-time resizing)."""
+
+    minutes: float | None = 20.0
+    max_steps: int | None = None
+    batch: int = 64
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    bf16: bool = True
+    seed: int = 0
+    save_every_s: float = 120.0
+    camera: str = SCENE_KEY
+    record_size: tuple[int, int] = (320, 180)
+    control_hz: float = 15.0
+    max_episodes: int | None = None
+    progress: bool = True
+    model: VLAConfig = field(default_factory=VLAConfig)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """steps, samples: totals over every (resumed) run; samples_per_s of this run;
+    first_loss, last_loss: mean loss of this run's first and last 20 steps."""
+
+    steps: int
+    samples: int
+    samples_per_s: float
+    first_loss: float
+    last_loss: float
+    checkpoint: Path
+
+
+def _lr(step: int, cfg: TrainConfig) -> float:
+    return cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
+
+
+def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = False,
+          command: str = "") -> TrainResult:
+    """Train on every usable episode under `demo_dirs`; write `out` (and its train state)."""
+    torch.manual_seed(cfg.seed)
+    if resume and out.is_file():
+        loaded = ck.load(out)
+        model, vocab, norm = loaded.model, loaded.vocab, loaded.norm
+        provenance = dict(loaded.train)
+    else:
+        model = None
+        provenance = {}
+    demos = load_demos(demo_dirs, (model.cfg if model else cfg.model).image_size,
+                       camera=cfg.camera, max_episodes=cfg.max_episodes)
+    if model is None:
+        vocab = Vocab.from_texts([*Vocab.from_tasks().words[2:], *demos.instructions])
+        mcfg = cfg.model if len(vocab) <= cfg.model.vocab_size else replace(
+            cfg.model, vocab_size=len(vocab))
+        model = VLAModel(mcfg)
+        norm = Normaliser.fit(demos, mcfg.chunk)
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    progress: dict[str, Any] = {"step": 0, "samples": 0, "elapsed_s": 0.0}
+    if resume and ck.train_state_path(out).is_file():
+        progress.update(ck.load_train_state(out, opt, model))
+    step0, samples0 = int(progress["step"]), int(progress["samples"])
+    batcher = Batcher(demos, norm, vocab, horizon=model.cfg.chunk, max_words=model.cfg.max_words)
+    rng = np.random.default_rng(cfg.seed + step0)
+    gen = torch.Generator().manual_seed(cfg.seed + step0)
+    provenance.update({"command": command, "seed": cfg.seed,
+                       "demos": [str(d) for d in demo_dirs], "episodes": len(demos.tasks),
+                       "steps_in_demos": len(demos), "tasks": sorted(set(demos.tasks)),
+                       "batch": cfg.batch, "lr": cfg.lr, "bf16": cfg.bf16})
+
+    def checkpoint(step: int, elapsed: float) -> None:
+        provenance.update({"train_steps": step, "train_samples": samples0 + (step - step0)
+                           * cfg.batch, "train_minutes": round(elapsed / 60, 2)})
+        ck.save(ck.VLACheckpoint(model=model, vocab=vocab, norm=norm, camera=cfg.camera,
+                                 record_size=cfg.record_size, control_hz=cfg.control_hz,
+                                 train=provenance), out)
+        ck.save_train_state(out, opt, model, {"step": step, "samples": provenance[
+            "train_samples"], "elapsed_s": elapsed})
+
+    losses: list[float] = []
+    start = time.perf_counter()
+    last_save = start
+    deadline = start + cfg.minutes * 60 if cfg.minutes is not None else float("inf")
+    step = step0
+    columns = (TextColumn("[bold]VLA train"), BarColumn(), TextColumn("{task.description}"),
+               TimeElapsedColumn())
+    total = cfg.max_steps if cfg.max_steps is not None else None
+    with Progress(*columns, disable=not cfg.progress) as bar:
+        job = bar.add_task("", total=total)
+        while time.perf_counter() < deadline and (cfg.max_steps is None
+                                                  or step - step0 < cfg.max_steps):
+            idx = rng.integers(0, len(demos), size=cfg.batch)
+            b = batcher.batch(idx, rng)
+            for g in opt.param_groups:
+                g["lr"] = _lr(step, cfg)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                loss = model.loss(b["image"], b["words"], b["word_mask"], b["state"],
+                                  b["actions"], b["action_valid"], generator=gen)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()  # type: ignore[no-untyped-call]
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            losses.append(float(loss.detach()))
+            step += 1
+            rate = (step - step0) * cfg.batch / (time.perf_counter() - start)
+            bar.update(job, advance=1, description=f"step {step} loss "
+                       f"{np.mean(losses[-20:]):.4f} {rate:.0f} samples/s")
+            if time.perf_counter() - last_save > cfg.save_every_s:
+                checkpoint(step, float(progress["elapsed_s"]) + time.perf_counter() - start)
+                last_save = time.perf_counter()
+    elapsed = time.perf_counter() - start
+    checkpoint(step, float(progress["elapsed_s"]) + elapsed)
+    model.eval()
+    n = step - step0
+    return TrainResult(steps=step, samples=samples0 + n * cfg.batch,
+                       samples_per_s=n * cfg.batch / max(elapsed, 1e-9),
+                       first_loss=float(np.mean(losses[:20])) if losses else float("nan"),
+                       last_loss=float(np.mean(losses[-20:])) if losses else float("nan"),
+                       checkpoint=out)

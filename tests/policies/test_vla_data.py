@@ -1,0 +1,114 @@
+"""Demo loading from a real recording (written by the runtime's writer), targets, training CLI."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vlaconf.policies import vla_checkpoint as ck
+from vlaconf.policies.vla_cli import main
+from vlaconf.policies.vla_data import Batcher, DemoFormatError, Normaliser, load_demos
+from vlaconf.policies.vla_train import TrainConfig, train
+from vlaconf.policies.vla_vocab import Vocab
+from vlaconf.runtime.dataset_schema import VideoKey, base_schema
+from vlaconf.runtime.dataset_writer import DatasetWriter
+from vlaconf.tests.policies.test_vla_model import TINY
+
+INSTR = "put the cup on the black area of the table"
+
+
+def write_demos(root: Path, lengths: tuple[int, ...] = (12, 9, 7),
+                success: tuple[bool, ...] = (True, False, True)) -> None:
+    key = VideoKey(name="observation.images.scene", height=48, width=64)
+    with DatasetWriter(root, schema=base_schema(), fps=15, robot_type="fr3",
+                       video_keys=(key,)) as w:
+        for e, (n, ok) in enumerate(zip(lengths, success, strict=True)):
+            w.start_episode(task="cup_on_table", instruction=INSTR, seed=e)
+            for i in range(n):
+                q = np.full(8, 0.1 * e + 0.01 * i, np.float32)
+                a = q + np.float32(0.05)
+                a[7] = float(i > n // 2)
+                last = i == n - 1  # recordings end on a 'hold' row with a NaN action
+                if last:
+                    a[:] = np.nan
+                frame = np.full((48, 64, 3), 20 * i % 255, np.uint8)
+                w.add_step({"observation.state": q, "action": a, "elapsed_s": i / 15,
+                            "command_source": "hold" if last else "policy",
+                            "cycle_time_ms": 1.0, "starved": False, "intervention": False},
+                           frames={"observation.images.scene": frame})
+            w.end_episode(success=ok, first_success_step=n - 1 if ok else None)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("demos")
+    write_demos(root)
+    return root
+
+
+def test_loads_successful_episodes_with_resized_frames(demo_dir: Path) -> None:
+    d = load_demos([demo_dir], 32)
+    # the failed episode is skipped, the NaN 'hold' row at each end dropped
+    assert len(d) == 11 + 6 and d.tasks == ["cup_on_table", "cup_on_table"]
+    assert d.frames.shape == (17, 32, 32, 3) and d.frames.dtype == np.uint8
+    assert d.state.shape == d.action.shape == (17, 8) and np.isfinite(d.action).all()
+    np.testing.assert_allclose(d.state[11, 0], 0.2, atol=1e-6)  # episode 2, step 0
+    assert d.episode_end.tolist() == [11] * 11 + [17] * 6
+    assert d.instructions == [INSTR]
+    idx, valid = d.chunk_indices(4)
+    assert idx[9].tolist() == [9, 10, 10, 10] and valid[9].tolist() == [True, True, False, False]
+    assert idx[11].tolist() == [11, 12, 13, 14] and valid[11].all()
+
+
+def test_targets_round_trip_through_the_normaliser(demo_dir: Path) -> None:
+    d = load_demos([demo_dir], 32)
+    norm = Normaliser.fit(d, 4)
+    b = Batcher(d, norm, Vocab.from_texts([INSTR]), horizon=4, max_words=6)
+    idx = np.arange(len(d))
+    out = b.batch(idx, None)
+    assert out["image"].shape == (17, 3, 32, 32) and float(out["image"].max()) <= 1.0
+    assert out["words"].shape == (17, 6) and bool(out["word_mask"].all())
+    back = norm.absolute(out["actions"].numpy(), d.state)
+    np.testing.assert_allclose(back, np.clip(d.action[b.chunk_idx], norm.action_low,
+                                             norm.action_high), atol=1e-5)
+    shifted = b.batch(idx, np.random.default_rng(0))["image"]
+    assert shifted.shape == out["image"].shape
+
+
+def test_missing_dataset_and_camera_are_named(tmp_path: Path, demo_dir: Path) -> None:
+    with pytest.raises(DemoFormatError, match="info.json"):
+        load_demos([tmp_path], 32)
+    with pytest.raises(DemoFormatError, match="features.observation.images.wrist"):
+        load_demos([demo_dir], 32, camera="observation.images.wrist")
+
+
+def test_train_then_resume_continues_the_count(tmp_path: Path, demo_dir: Path) -> None:
+    cfg = TrainConfig(minutes=None, max_steps=3, batch=4, bf16=False, progress=False, model=TINY)
+    out = tmp_path / "m.safetensors"
+    r1 = train([demo_dir], out, cfg, command="test")
+    assert r1.steps == 3 and out.is_file() and ck.train_state_path(out).is_file()
+    r2 = train([demo_dir], out, cfg, resume=True)
+    assert r2.steps == 6 and r2.samples == 24
+    loaded = ck.load(out)
+    assert loaded.train["train_steps"] == 6 and loaded.train["episodes"] == 2
+    assert loaded.model.cfg.tap_layer == TINY.tap_layer
+
+
+def test_cli_train_and_info(tmp_path: Path, demo_dir: Path, capsys: pytest.CaptureFixture[str]
+                            ) -> None:
+    out = tmp_path / "c.safetensors"
+    assert main(["train", "--demos", str(demo_dir), "--out", str(out), "--max-steps", "1",
+                 "--batch", "2", "--no-bf16"]) == 0
+    assert "train_steps=1" in capsys.readouterr().out
+    assert main(["info", str(out)]) == 0
+    assert '"parameters"' in capsys.readouterr().out
+    assert main(["info", str(tmp_path / "missing.safetensors")]) == 2
+    assert "does not exist" in capsys.readouterr().err

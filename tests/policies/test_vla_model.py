@@ -1,0 +1,113 @@
+"""The built-in VLA's torch model: token shapes, tap layer, flow-matching loss, sampling."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from vlaconf.policies.vla_model import VLAConfig, VLAModel
+
+TINY = VLAConfig(image_size=32, stem_channels=(8, 8, 16), d_model=32, n_layers=2, n_heads=2,
+                 ff_mult=2, vocab_size=20, max_words=6, chunk=16, head_hidden=256, time_dim=16,
+                 tap_layer=1)
+
+
+def _inputs(b: int, cfg: VLAConfig = TINY, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.zeros(b, cfg.max_words, dtype=torch.bool)
+    mask[:, :3] = True
+    return {"image": torch.rand(b, 3, cfg.image_size, cfg.image_size, generator=g),
+            "words": torch.randint(2, cfg.vocab_size, (b, cfg.max_words), generator=g) * mask,
+            "word_mask": mask, "state": torch.randn(b, 8, generator=g)}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def test_trunk_shapes_and_default_size() -> None:
+    torch.manual_seed(0)
+    m = VLAModel(TINY)
+    out = m.trunk(**_inputs(3))
+    assert out.visual.shape == (3, 4, 32)  # 32 px / 16 -> 2 x 2 patch tokens
+    assert out.language.shape == (3, 6, 32)
+    assert out.language_mask.shape == (3, 6) and out.language_mask[:, :3].all()
+    assert out.context.shape == (3, 64)
+    v = m.velocity(torch.randn(3, 16, 8), torch.rand(3), out.context)
+    assert v.shape == (3, 16, 8)
+    full = VLAConfig()
+    assert full.n_visual == 64 and full.max_words == 16 and full.chunk == 16
+    n = sum(p.numel() for p in VLAModel(full).parameters())
+    assert 4.0e6 < n < 5.2e6  # FACTS.md's probed 4.65 M-parameter shape
+
+
+def test_tap_is_the_configured_layer_output() -> None:
+    torch.manual_seed(0)
+    for layer in (0, 1, 2):
+        m = VLAModel(VLAConfig(**{**TINY.to_json(), "stem_channels": (8, 8, 16),
+                                  "tap_layer": layer})).eval()
+        seen: list[torch.Tensor] = []
+        hooks = [lyr.register_forward_hook(lambda _m, _i, o, s=seen: s.append(o))
+                 for lyr in m.layers]
+        out = m.trunk(**_inputs(2))
+        for h in hooks:
+            h.remove()
+        assert len(seen) == 2  # each trunk layer ran exactly once
+        if layer == 0:
+            assert not torch.allclose(out.visual, seen[0][:, :4])
+        else:
+            torch.testing.assert_close(out.visual, seen[layer - 1][:, :4])
+            torch.testing.assert_close(out.language, seen[layer - 1][:, 4:10])
+
+
+def test_padding_words_do_not_change_the_output() -> None:
+    torch.manual_seed(0)
+    m = VLAModel(TINY).eval()
+    x = _inputs(1)
+    a = m.trunk(**x).context
+    x["words"] = x["words"].clone()
+    x["words"][:, 4:] = 7  # masked positions: a different id must not matter
+    torch.testing.assert_close(m.trunk(**x).context, a)
+
+
+def test_flow_matching_loss_decreases_on_tiny_overfit_set() -> None:
+    torch.manual_seed(0)
+    m = VLAModel(TINY)
+    x = _inputs(8, seed=1)
+    actions = torch.randn(8, 16, 8, generator=torch.Generator().manual_seed(2)) * 0.5
+    valid = torch.ones(8, 16, dtype=torch.bool)
+    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(3)
+    losses = []
+    for _ in range(300):
+        loss = m.loss(**x, actions=actions, action_valid=valid, generator=g)
+        opt.zero_grad()
+        loss.backward()  # type: ignore[no-untyped-call]
+        opt.step()
+        losses.append(float(loss.detach()))
+    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    assert last < 0.75 * first, (first, last)
+    # and the sampled chunks moved towards the demonstrated ones
+    m.eval()
+    with torch.no_grad():
+        ctx = m.trunk(**x).context
+        err = (m.sample(ctx, 10, generator=torch.Generator().manual_seed(0)) - actions).pow(2).mean()
+    assert float(err) < float(actions.pow(2).mean() + 1.0)  # noise alone: E|a|^2 + 1
+
+
+def test_sampling_is_deterministic_with_a_seeded_generator() -> None:
+    torch.manual_seed(0)
+    m = VLAModel(TINY).eval()
+    ctx = m.trunk(**_inputs(2)).context
+    a = m.sample(ctx, 5, generator=torch.Generator().manual_seed(4))
+    b = m.sample(ctx, 5, generator=torch.Generator().manual_seed(4))
+    c = m.sample(ctx, 5, generator=torch.Generator().manual_seed(5))
+    torch.testing.assert_close(a, b)
+    assert not torch.allclose(a, c)
+
+
+@pytest.mark.parametrize("bad", [{"image_size": 40}, {"tap_layer": 3}, {"d_model": 31}])
+def test_config_rejects_bad_shapes(bad: dict[str, int]) -> None:
+    with pytest.raises(ValueError):
+        VLAConfig(**{**TINY.to_json(), "stem_channels": (8, 8, 16), **bad})
