@@ -141,6 +141,7 @@ class RobotDescription:
             tcp_offset=self.tcp_offset,
             home=self.home,
             dq_max=self.limits.dq_max * self.dynamics_factor,
+            ddq_max=self.limits.ddq_max * self.dynamics_factor,
             gripper_max_width=self.gripper_max_width,
             gripper_max_force=self.gripper_max_force,
         )

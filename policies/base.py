@@ -42,6 +42,9 @@ class Observation:
     # Scripted experts read it here, never from the live world: inference runs off the loop
     # while physics advances, so a live read would be torn and nondeterministic.
     sim_state: dict[str, npt.NDArray[np.float64]] = field(default_factory=dict)
+    # The last joint target the loop sent (after the supervisor) [rad], None before the first
+    # one or after a hold: planners continue from it rather than from the lagging measured q.
+    commanded_q: npt.NDArray[np.float64] | None = None
 
     @property
     def state(self) -> npt.NDArray[np.float32]:

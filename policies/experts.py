@@ -6,6 +6,7 @@ from collections.abc import Callable
 from typing import Any
 
 from vlaconf.policies.base import Policy
+from vlaconf.policies.retime import Retimed
 from vlaconf.policies.scripted_cup import ScriptedCupExpert
 from vlaconf.policies.scripted_duck import ScriptedDuckExpert
 from vlaconf.policies.scripted_towel import ScriptedTowelExpert
@@ -25,9 +26,12 @@ def expert_tasks() -> tuple[str, ...]:
 
 
 def build_expert(world: SimWorld, ik_model: Any, tcp_frame: str) -> Policy:
-    """The scripted expert of the world's task; `ik_model` is the arm's Pinocchio model."""
+    """The scripted expert of the world's task, its chunks re-timed inside the speeds and
+    accelerations the arm driver delivers; `ik_model` is the arm's Pinocchio model."""
     name = world.task_config.name
     factory = _EXPERTS.get(name)
     if factory is None:
         raise ValueError(f"no scripted expert for task {name!r} (have: {', '.join(_EXPERTS)})")
-    return factory(world, ik_model, tcp_frame)
+    # 0.95: a margin for the servo's tracking overshoot.
+    return Retimed(factory(world, ik_model, tcp_frame), dq_max=0.95 * world.arm.dq_max,
+                   ddq_max=0.95 * world.arm.ddq_max)

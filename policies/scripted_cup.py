@@ -20,6 +20,7 @@ import numpy as np
 
 from vlaconf.policies.base import Observation, PolicyMetadata, PolicyOutput
 from vlaconf.policies.ik import FloatArray, PoseIK
+from vlaconf.policies.motion import plan_start
 from vlaconf.sim.task_config import CupOnTableConfig
 from vlaconf.sim.world import SimWorld
 
@@ -76,7 +77,7 @@ class ScriptedCupExpert:
 
     def infer(self, obs: Observation) -> PolicyOutput:
         tcp, _ = self._ik.fk(obs.q)
-        q_start = self._commanded_at(obs.step, obs.q)
+        q_start = plan_start(obs, self._last_plan)
         if "cup_pos" not in obs.sim_state:
             raise ValueError("scripted_cup needs Observation.sim_state['cup_pos'] (sim only)")
         cup = obs.sim_state["cup_pos"]
@@ -90,23 +91,6 @@ class ScriptedCupExpert:
         rows = self._plan(q_start, waypoint, closure, v_now)
         self._last_plan = (obs.step, rows)
         return PolicyOutput(actions=rows)
-
-    def _commanded_at(self, step: int, measured: FloatArray) -> FloatArray:
-        """Where the previous chunk commands the arm at `step`; the measured q without one.
-
-        Planning from the commanded (not the lagging measured) state, with the IK warm
-        started there, makes consecutive chunks continue each other: no jump at a chunk
-        boundary, and the same elbow posture (the 7th joint's null space) across chunks.
-        """
-        if self._last_plan is not None:
-            origin, rows = self._last_plan
-            i = step - origin
-            if 0 <= i < len(rows) and np.max(np.abs(rows[i, :7] - measured)) < 0.2:
-                start: FloatArray = rows[i, :7].copy()
-                return start
-        return measured
-
-    # --- phase logic ----------------------------------------------------------------
 
     def _held(self, obs: Observation, tcp: FloatArray, cup: FloatArray) -> bool:
         d = 2 * self._cup_r

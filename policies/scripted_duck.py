@@ -25,6 +25,7 @@ import numpy as np
 
 from vlaconf.policies.base import Observation, PolicyMetadata, PolicyOutput
 from vlaconf.policies.ik import FloatArray, IKError, PoseIK
+from vlaconf.policies.motion import plan_start
 from vlaconf.sim.duck_into_cooker import DuckIntoCookerConfig
 from vlaconf.sim.world import SimWorld
 
@@ -137,7 +138,7 @@ class ScriptedDuckExpert:
     def infer(self, obs: Observation) -> PolicyOutput:
         s = _State.read(obs.sim_state)
         tcp, _ = self._ik.fk(obs.q)
-        q_start = self._commanded_at(obs.step, obs.q)
+        q_start = plan_start(obs, self._last_plan)
         self._hold_at, rot = self._ik.fk(q_start)  # "stay" means stay where we are commanded
         self._hold_yaw = self._yaw_of(rot)
         if obs.gripper_command > 0.5:
@@ -150,19 +151,6 @@ class ScriptedDuckExpert:
             else self._plan_line(q_start, motion)
         self._last_plan = (obs.step, rows)
         return PolicyOutput(actions=rows)
-
-    def _commanded_at(self, step: int, measured: FloatArray) -> FloatArray:
-        """Where the previous chunk commands the arm at `step`; the measured q without one
-        (planning from the commanded state keeps consecutive chunks continuous)."""
-        if self._last_plan is not None:
-            origin, rows = self._last_plan
-            i = step - origin
-            if 0 <= i < len(rows) and np.max(np.abs(rows[i, :7] - measured)) < 0.2:
-                start: FloatArray = rows[i, :7].copy()
-                return start
-        return measured
-
-    # --- orientation ------------------------------------------------------------------
 
     def _rot(self, yaw: float) -> FloatArray:
         c, s = math.cos(yaw), math.sin(yaw)

@@ -28,6 +28,7 @@ import numpy as np
 
 from vlaconf.policies.base import Observation, PolicyMetadata, PolicyOutput
 from vlaconf.policies.ik import FloatArray, IKError, PoseIK
+from vlaconf.policies.motion import plan_start
 from vlaconf.sim import towel_metrics as tm
 from vlaconf.sim.fold_towel import FoldTowelConfig
 from vlaconf.sim.world import SimWorld
@@ -99,7 +100,7 @@ class ScriptedTowelExpert:
             raise ValueError("scripted_towel needs Observation.sim_state['towel_verts'] (sim only)")
         verts = np.asarray(obs.sim_state["towel_verts"], dtype=np.float64)
         touched = bool(obs.sim_state.get("towel_touched", np.zeros(1))[0] > 0.5)
-        q_start = self._commanded_at(obs.step, obs.q)
+        q_start = plan_start(obs, self._last_plan)
         tcp, _ = self._ik.fk(obs.q)
         hold_at, _ = self._ik.fk(q_start)  # "stay" means stay where we are commanded
         self._track_gripper(obs)
@@ -107,17 +108,6 @@ class ScriptedTowelExpert:
         rows = self._plan(q_start, waypoint, yaw, closure, speed)
         self._last_plan = (obs.step, rows)
         return PolicyOutput(actions=rows)
-
-    def _commanded_at(self, step: int, measured: FloatArray) -> FloatArray:
-        """Where the previous chunk commands the arm at `step`; the measured q without one
-        (planning from the commanded state makes consecutive chunks continue each other)."""
-        if self._last_plan is not None:
-            origin, rows = self._last_plan
-            i = step - origin
-            if 0 <= i < len(rows) and np.max(np.abs(rows[i, :7] - measured)) < 0.2:
-                start: FloatArray = rows[i, :7].copy()
-                return start
-        return measured
 
     def _track_gripper(self, obs: Observation) -> None:
         """Since when the gripper has been commanded closed / open [s, robot clock]."""

@@ -69,6 +69,7 @@ class ControlLoop:
         self._read_cameras = record_images or policy.metadata.uses_images
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="policy")
         self._pending: _Pending | None = None
+        self._sent_q: np.ndarray | None = None  # last joint target sent (Observation.commanded_q)
 
     def close(self) -> None:
         self._executor.shutdown(wait=True)
@@ -86,6 +87,7 @@ class ControlLoop:
         for hook in self.hooks:
             hook.on_episode_start(spec)
         trips0 = self.arm.watchdog_trips
+        self._sent_q = None
         try:
             self.clock.start()
             await self._start_guard(spec.start_pose)
@@ -226,7 +228,7 @@ class ControlLoop:
         return Observation(q=arm.q, dq=arm.dq, gripper_width=grip.width,
                            gripper_command=grip.command, instruction=spec.instruction, step=step,
                            timestamp=arm.timestamp, images=images, depth=depth,
-                           sim_state=self.env.privileged())
+                           sim_state=self.env.privileged(), commanded_q=self._sent_q)
 
     async def _schedule(self, sched: ChunkSchedule, pending: _Pending | None, obs: Observation,
                         step: int, stats: CycleStats) -> tuple[_Pending | None, float]:
@@ -273,6 +275,7 @@ class ControlLoop:
 
     async def _hold(self, stats: CycleStats) -> None:
         stats.holds += 1
+        self._sent_q = None
         await self.arm.hold()
 
     async def _send(self, cmd: Command, stats: CycleStats) -> Command:
@@ -281,6 +284,7 @@ class ControlLoop:
             return cmd
         try:
             await self.arm.command(cmd.q)
+            self._sent_q = np.array(cmd.q, dtype=np.float64)
             if cmd.gripper is not None:
                 await self.gripper.command(cmd.gripper)
         except InvalidCommandError as exc:

@@ -39,5 +39,6 @@ class ArmAsset:
     # Joint speeds the arm driver will deliver [rad/s]: the limits times the dynamics factor.
     # Scripted experts keep their chunks inside them, so what they plan is what happens.
     dq_max: npt.NDArray[np.float64]
+    ddq_max: npt.NDArray[np.float64]  # [rad/s^2] likewise
     gripper_max_width: float
     gripper_max_force: float

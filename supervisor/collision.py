@@ -105,11 +105,17 @@ class Bounds:
     box_min: tuple[float, float, float]
     box_max: tuple[float, float, float]
     floor_z: float
+    # Links allowed to touch the table (fingertips) and the lower floor their hulls are held to.
+    contact_links: frozenset[str] = frozenset()
+    contact_floor_z: float = 0.0
 
     def halfspaces(self) -> list[tuple[str, str, FloatArray, float]]:
-        """(kind, name, n, d): coal's halfspace n.x <= d is the forbidden side."""
-        out: list[tuple[str, str, FloatArray, float]] = [("table", "table", np.array([0.0, 0.0, 1.0]),
-                                                          self.floor_z)]
+        """(kind, name, n, d): coal's halfspace n.x <= d is the forbidden side. The
+        "table_contact" halfspace is paired with `contact_links` only, "table" with the rest."""
+        up = np.array([0.0, 0.0, 1.0])
+        out: list[tuple[str, str, FloatArray, float]] = [("table", "table", up, self.floor_z)]
+        if self.contact_links:
+            out.append(("table", "table_contact", up.copy(), self.contact_floor_z))
         for k, axis in enumerate("xyz"):
             n = np.zeros(3)
             n[k] = -1.0
@@ -149,11 +155,19 @@ class ArmGeometry:
 
     def _add_bounds(self, bounds: Bounds) -> None:
         moving = [i for i, o in enumerate(self.gmodel.geometryObjects) if o.parentJoint != 0]
+        known = {geometry_link(self.model, self.gmodel, i) for i in moving}
+        unknown = sorted(bounds.contact_links - known)
+        if unknown:
+            raise ValueError(f"workspace.contact_links names no moving link: {unknown} "
+                             f"(links: {sorted(known)})")
         for kind, name, n, d in bounds.halfspaces():
             obj = pin.GeometryObject(name, 0, 0, pin.SE3.Identity(), coal.Halfspace(n, d))
             idx = self.gmodel.addGeometryObject(obj)
             self._kind[name] = kind
             for i in moving:  # the base link stands on the table and cannot move: never paired
+                contact = geometry_link(self.model, self.gmodel, i) in bounds.contact_links
+                if (name == "table" and contact) or (name == "table_contact" and not contact):
+                    continue
                 self.gmodel.addCollisionPair(pin.CollisionPair(i, idx))
 
     @property

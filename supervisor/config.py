@@ -60,6 +60,11 @@ class WorkspaceConfig(StrictModel):
     box_max: Vec3
     table_z: float = 0.0
     table_margin: Annotated[float, Field(ge=0, le=0.2)] = 0.01
+    # Links that may touch the table: the fingertips press into cloth and slide under flat
+    # objects. Their hulls may reach `contact_depth` [m] below the table plane (the hull is
+    # a little larger than the finger); every other link keeps `table_margin` above it.
+    contact_links: dict[str, list[str]] = {}  # robot name -> link names
+    contact_depth: Annotated[float, Field(ge=0, le=0.03)] = 0.006
 
     @model_validator(mode="after")
     def _ordered(self) -> WorkspaceConfig:

@@ -86,7 +86,9 @@ class SafetyFilter:
         ws = config.workspace
         bounds = Bounds(box_min=(ws.box_min[0], ws.box_min[1], ws.box_min[2]),
                         box_max=(ws.box_max[0], ws.box_max[1], ws.box_max[2]),
-                        floor_z=ws.table_z + ws.table_margin)
+                        floor_z=ws.table_z + ws.table_margin,
+                        contact_links=frozenset(ws.contact_links.get(robot.name, [])),
+                        contact_floor_z=ws.table_z - ws.contact_depth)
         disabled = load_disabled_pairs(config.disabled_pairs[robot.name], robot, base)
         self.geometry = ArmGeometry(robot, disabled, bounds)
         self.config, self.dt = config, period_s

@@ -7,12 +7,19 @@ safety:
   dynamics_factor: 1.0
   jump_max_rad: 0.15
   swept_points: 5
-  manipulability_min: 0.01
+  # sqrt(det(J J^T)) at the target: 0.01 refused the towel fold (elbow folded near the table
+  # edge, w = 0.0098), which is far from rank loss; 0.005 still refuses the singular set.
+  manipulability_min: 0.005
   workspace:
     box_min: [-0.40, -0.85, -0.05]
     box_max: [1.00, 0.85, 1.40]
     table_z: 0.0
     table_margin: 0.005
+    # The fingertips may touch the table (cloth grasps); their hulls may reach 6 mm below it.
+    contact_links:
+      fr3: [fr3_leftfinger, fr3_rightfinger]
+      panda: [panda_leftfinger, panda_rightfinger]
+    contact_depth: 0.006
   disabled_pairs:
     panda: srdf
     fr3: collision/fr3.yaml

@@ -13,6 +13,7 @@ from vlaconf.drivers.mujoco_arm import MujocoArm
 from vlaconf.drivers.mujoco_gripper import MujocoGripper
 from vlaconf.policies.base import Observation, Policy
 from vlaconf.policies.experts import build_expert
+from vlaconf.policies.retime import Retimed
 from vlaconf.policies.scripted_duck import ScriptedDuckExpert
 from vlaconf.sim.task_config import load_task
 from vlaconf.sim.world import SimWorld
@@ -95,8 +96,8 @@ def test_protocol_metadata_and_registry(rig: Rig) -> None:
     assert isinstance(pol, Policy)
     md = pol.metadata
     assert md.name == "scripted_duck" and md.chunk == 16 and not md.uses_images
-    assert isinstance(build_expert(rig.world, rig.pin_model, rig.robot.tcp_frame),
-                      ScriptedDuckExpert)
+    built = build_expert(rig.world, rig.pin_model, rig.robot.tcp_frame)
+    assert isinstance(built, Retimed) and isinstance(built.inner, ScriptedDuckExpert)
 
 
 def test_needs_privileged_state(rig: Rig) -> None:

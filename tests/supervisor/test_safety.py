@@ -21,7 +21,10 @@ DT = 1 / 15
 Z = np.zeros(7)
 # Found by sampling (seed 1): each collides under the named rule, the home pose under none.
 SELF_COLLIDING = np.array([-1.93, 1.68, 0.09, -2.7, 0.7, 3.66, 0.68])  # link0 / link5
-BELOW_TABLE = np.array([-1.38, 0.94, 1.13, -2.66, -0.7, 2.21, 0.99])  # a finger under the table
+# A finger's hull a few mm under the table: allowed (workspace.contact_links, cloth grasps).
+FINGER_TOUCHES_TABLE = np.array([-1.38, 0.94, 1.13, -2.66, -0.7, 2.21, 0.99])
+BELOW_TABLE = np.array([-1.27, 0.76, 0.76, -3.027, -0.45, 2.54, 1.08])  # the hand under the table
+FINGER_DEEP = np.array([-1.07, 0.95, 1.01, -2.26, -0.85, 1.96, 1.29])  # a finger well under it
 OUTSIDE_BOX = np.array([-0.52, 0.18, -2.69, -0.87, 0.22, 1.84, 1.73])  # hand behind x_min
 # Both ends free; halfway link5 hits the hand.
 SWEEP_A = np.array([-2.12, -1.3, -1.11, -1.82, -2.55, 0.5, 0.96])
@@ -132,6 +135,16 @@ def test_geometric_rules_hold(fr3, cfg, q, rule):
     res = check(make(fr3, cfg), q)
     assert res.action == "hold" and res.q is None
     assert [v.rule for v in res.violations] == [rule]
+
+
+def test_fingertips_may_touch_the_table_but_not_dig_in(fr3, cfg):
+    assert check(make(fr3, cfg), FINGER_TOUCHES_TABLE).action == "pass"
+    deep = check(make(fr3, cfg), FINGER_DEEP)
+    assert deep.action == "hold" and "fr3_leftfinger / table_contact" in deep.violations[0].detail
+    # Without contact links the touching finger is refused like any other link.
+    ws = cfg.workspace.model_copy(update={"contact_links": {}})
+    strict = check(make(fr3, cfg, workspace=ws), FINGER_TOUCHES_TABLE)
+    assert [v.rule for v in strict.violations] == ["table"]
 
 
 def test_swept_path_catches_a_collision_between_free_endpoints(fr3, cfg):
