@@ -21,10 +21,19 @@ from vlaconf.configs.loader import ConfigError
 from vlaconf.drivers.base import DriverError
 from vlaconf.drivers.description import RobotDescription, load_robot
 from vlaconf.policies.base import Policy
+from vlaconf.runtime.assist import AssistHook
 from vlaconf.runtime.config import LoopConfig, load_loop_config
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec
 from vlaconf.runtime.loop import ControlLoop
-from vlaconf.runtime.sim_stack import POLICIES, SimStack, build_hooks, build_policy, build_sim_stack
+from vlaconf.runtime.sim_stack import (
+    POLICIES,
+    AssistSpec,
+    SimStack,
+    build_hooks,
+    build_policy,
+    build_sim_stack,
+    sim_leader,
+)
 from vlaconf.runtime.timing import CycleStats
 from vlaconf.sim.task_config import BaseTaskConfig, load_task
 
@@ -67,6 +76,18 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--supervisor-config", default=None, metavar="FILE",
                    help="supervisor YAML: safety rules, limits and margins "
                         "(default: configs/supervisor/default.yaml)")
+    p.add_argument("--assist", action="store_true",
+                   help="confidence-triggered teleop handoff: when confidence falls below tau "
+                        "the leader takes over for at most K chunks (docs/teleop.md)")
+    p.add_argument("--leader", default="sim", choices=("sim", "gello"),
+                   help="with --assist: the simulated teleoperator (default) or a GELLO arm")
+    p.add_argument("--leader-port", default=None, help="GELLO serial port (with --leader gello)")
+    p.add_argument("--gello-calibration", type=Path, default=None,
+                   help="GELLO calibration YAML (with --leader gello)")
+    p.add_argument("--trigger-script", default=None, metavar="WINDOWS",
+                   help="with --assist and a policy without features (the scripted expert): "
+                        "inject low confidence in step windows, e.g. '40-60,120-130'; recorded "
+                        "as source 'schedule', never as an estimate")
     p.add_argument("--record", type=Path, default=None, metavar="DIR",
                    help="record every episode to DIR (LeRobotDataset v3 layout, docs/dataset.md)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE",
@@ -81,8 +102,15 @@ def _episode_line(r: EpisodeResult) -> str:
     return (f"episode {r.spec.index:3d} seed {r.spec.seed:5d} {mark[r.success]} "
             f"steps {r.steps:4d} sim {r.sim_duration_s:5.1f}s wall {r.wall_duration_s:5.2f}s "
             f"loop p99 {s['overhead_p99_ms']:.2f}ms starved {int(s['starved_cycles'])}"
-            + _safety_text(r)
+            + _safety_text(r) + _assist_text(r)
             + ("" if r.reason in ("success", "time_limit") else f" [dim]{r.reason}[/]"))
+
+
+def _assist_text(r: EpisodeResult) -> str:
+    notes = r.notes.get("assist")
+    if not isinstance(notes, dict):
+        return ""
+    return f" handoffs {notes.get('handoffs', 0)} teleop steps {notes.get('teleop_steps', 0)}"
 
 
 def _safety_text(r: EpisodeResult) -> str:
@@ -126,11 +154,32 @@ def _build(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConf
         raise
 
 
+def _assist(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDescription
+            ) -> AssistSpec | None:
+    if not args.assist:
+        return None
+    from vlaconf.runtime.assist import ScheduledConfidence
+
+    source = ScheduledConfidence.parse(args.trigger_script)
+    if args.leader == "gello":
+        from vlaconf.teleop.gello import GelloBus, GelloCalibration, GelloLeader
+
+        gello = GelloLeader(GelloBus(args.leader_port), GelloCalibration.load(args.gello_calibration))
+        gello.start()
+        return AssistSpec(leader=gello, source=source)
+    if not isinstance(stack, SimStack):
+        raise ConfigError("--leader", "sim", "the simulated leader needs --robot sim")
+    return AssistSpec(leader=sim_leader(stack, robot), source=source)
+
+
 async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]:
     robot = load_robot(args.robot_config)
     task = load_task(args.task, args.suite)
     loop_cfg = load_loop_config(args.loop_config)
     stack, policy = _build(args, robot, task, loop_cfg)
+    assist = _assist(args, stack, robot)
+    hooks = build_hooks(robot, loop_cfg, args.supervisor_config, assist)
+    assist_hook = next((h for h in hooks if isinstance(h, AssistHook)), None)
     sinks = []
     if args.record is not None:
         from vlaconf.runtime.collect import record_sizes
@@ -138,9 +187,9 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
 
         sizes = record_sizes(task)
         cams = {c.name: sizes[c.name] for c in stack.cameras if c.name in sizes}
-        sinks.append(EpisodeRecorder.open(args.record, cameras=cams, loop=loop_cfg,
-                                          robot=robot.name))
-    hooks = build_hooks(robot, loop_cfg, args.supervisor_config)
+        sinks.append(EpisodeRecorder.open(
+            args.record, cameras=cams, loop=loop_cfg, robot=robot.name,
+            supervisor_state=None if assist_hook is None else assist_hook.state_at))
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
                        clock=stack.clock, env=stack.env, config=loop_cfg, sinks=sinks,
                        hooks=hooks, record_images=args.record is not None)
@@ -169,6 +218,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     if args.episodes < 1:
         print("error: --episodes must be at least 1", file=sys.stderr)
+        return 2
+    if args.assist and args.trigger_script is None:
+        print("error: --assist needs a confidence source: the scripted policy has no features "
+              "for the estimator, so give --trigger-script (the built-in VLA's estimator "
+              "wiring is not in this CLI yet)", file=sys.stderr)
+        return 2
+    if args.assist and args.leader == "gello" and (args.leader_port is None
+                                                   or args.gello_calibration is None):
+        print("error: --leader gello needs --leader-port and --gello-calibration", file=sys.stderr)
         return 2
     if (args.robot == "fr3") != (args.robot_ip is not None):
         print("error: --robot fr3 needs --robot-ip, and --robot-ip needs --robot fr3",

@@ -8,6 +8,7 @@ The format is documented in docs/dataset.md.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,7 @@ import cv2
 import numpy as np
 
 from vlaconf.runtime.config import LoopConfig
-from vlaconf.runtime.dataset_schema import StepSchema, VideoKey, base_schema
+from vlaconf.runtime.dataset_schema import SUPERVISOR_STATE, StepSchema, VideoKey, base_schema
 from vlaconf.runtime.dataset_writer import DatasetWriter
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
 
@@ -32,19 +33,27 @@ def video_key(camera: str) -> str:
 
 
 class EpisodeRecorder:
-    def __init__(self, writer: DatasetWriter, cameras: dict[str, tuple[int, int]]):
+    def __init__(self, writer: DatasetWriter, cameras: dict[str, tuple[int, int]],
+                 supervisor_state: Callable[[int], str | None] | None = None):
+        """supervisor_state: step -> handoff state (the assist hook's `state_at`); when given,
+        the dataset has a `supervisor_state` column."""
         self.writer = writer
         self._cameras = cameras  # name -> recorded (height, width)
+        self._state_of = supervisor_state
 
     @classmethod
     def open(cls, root: Path, *, cameras: dict[str, tuple[int, int]], loop: LoopConfig,
-             robot: str, schema: StepSchema | None = None) -> EpisodeRecorder:
+             robot: str, schema: StepSchema | None = None,
+             supervisor_state: Callable[[int], str | None] | None = None) -> EpisodeRecorder:
         """cameras: name -> (height, width) [px] of the recorded video; frames of another
         size are resized (area filter) before encoding."""
         keys = [VideoKey(name=video_key(n), height=h, width=w) for n, (h, w) in cameras.items()]
-        writer = DatasetWriter(root, schema=schema or base_schema(), fps=round(loop.control_hz),
+        schema = schema or base_schema()
+        if supervisor_state is not None:
+            schema = schema.with_columns(SUPERVISOR_STATE)
+        writer = DatasetWriter(root, schema=schema, fps=round(loop.control_hz),
                                robot_type=robot, video_keys=keys)
-        return cls(writer, dict(cameras))
+        return cls(writer, dict(cameras), supervisor_state)
 
     def start_episode(self, spec: EpisodeSpec) -> None:
         self.writer.start_episode(task=spec.task, instruction=spec.instruction, seed=spec.seed,
@@ -72,8 +81,11 @@ class EpisodeRecorder:
     def step(self, record: StepRecord) -> None:
         frames = {video_key(c): _fit(record.obs.images[c], hw)
                   for c, hw in self._cameras.items() if c in record.obs.images}
-        self.writer.add_step(self.row(record),
-                             frames if len(frames) == len(self._cameras) else None)
+        row = self.row(record)
+        if self._state_of is not None:
+            # Hooks run before sinks each cycle, so the state of this step is known here.
+            row["supervisor_state"] = self._state_of(record.step) or "autonomous"
+        self.writer.add_step(row, frames if len(frames) == len(self._cameras) else None)
 
     def write_episode(self, *, task: str, instruction: str, seed: int,
                       steps: list[tuple[dict[str, Any], dict[str, np.ndarray]]],

@@ -18,6 +18,7 @@ from vlaconf.drivers.mujoco_camera import MujocoCamera
 from vlaconf.drivers.mujoco_gripper import MujocoGripper
 from vlaconf.policies.base import Policy
 from vlaconf.policies.experts import build_expert
+from vlaconf.runtime.assist import AssistHook, ConfidenceSource
 from vlaconf.runtime.clock import Clock, LockstepClock, RealtimeClock
 from vlaconf.runtime.config import LoopConfig
 from vlaconf.runtime.episode import LoopHook
@@ -27,6 +28,8 @@ from vlaconf.sim.task_config import CameraConfig, TaskConfig, WristCameraConfig
 from vlaconf.sim.world import RealtimeRunner, SimWorld
 from vlaconf.supervisor.config import load_supervisor_config
 from vlaconf.supervisor.safety import SafetyFilter, SafetyFilterHook
+from vlaconf.teleop.leader import Leader
+from vlaconf.teleop.sim_leader import SimLeader
 
 POLICIES = ("scripted",)
 
@@ -109,11 +112,31 @@ def _camera(world: SimWorld, name: str, cam: CameraConfig | WristCameraConfig,
                                          depth_std_rel=n.depth_std_rel, dropout=n.dropout))
 
 
-def build_hooks(robot: RobotDescription, loop: LoopConfig,
-                supervisor_config: str | None = None) -> list[LoopHook]:
-    """The loop's hooks, in order; the safety filter is last so it sees what would be sent."""
+def build_hooks(robot: RobotDescription, loop: LoopConfig, supervisor_config: str | None = None,
+                assist: AssistSpec | None = None) -> list[LoopHook]:
+    """The loop's hooks, in order: the assisted handoff (when asked for), then the safety
+    filter, last, so it sees every command that would be sent, whatever its source."""
     cfg = load_supervisor_config(supervisor_config)
-    return [SafetyFilterHook(SafetyFilter(robot, cfg.safety, period_s=loop.period))]
+    safety = SafetyFilter(robot, cfg.safety, period_s=loop.period)
+    hooks: list[LoopHook] = []
+    if assist is not None:
+        hooks.append(AssistHook(cfg, robot.limits, assist.leader, assist.source,
+                                period_s=loop.period, safety=safety))
+    hooks.append(SafetyFilterHook(safety))
+    return hooks
+
+
+@dataclass
+class AssistSpec:
+    """What `--assist` needs: the teleoperator's leader and where confidence comes from."""
+
+    leader: Leader
+    source: ConfidenceSource
+
+
+def sim_leader(stack: SimStack, robot: RobotDescription) -> Leader:
+    """The simulated teleoperator: the task's scripted expert moving a leader arm."""
+    return SimLeader(build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame))
 
 
 def build_policy(name: str, stack: SimStack, robot: RobotDescription) -> Policy:

@@ -115,3 +115,28 @@ def test_record_writes_a_readable_lerobot_episode(tmp_path: Path) -> None:
     assert steps["observation.state"].shape == (ep.length, 8)
     frames = reader.read_frames(0, "observation.images.scene")
     assert frames.shape == (ep.length, 180, 320, 3)
+
+
+def test_assist_hands_off_and_records_the_supervisor_state(tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    from vlaconf.runtime.dataset_reader import DatasetReader
+
+    root = tmp_path / "assisted"
+    assert main(["--task", "cup_on_table", "--episodes", "1", "--assist", "--trigger-script",
+                 "40-45", "--record", str(root)]) == 0
+    line = capsys.readouterr().out
+    assert "success" in line and "handoffs 1 teleop steps 32" in line  # K = 4 chunks of 8
+    steps = DatasetReader(root).read_steps(0)
+    states = list(steps["supervisor_state"])
+    assert states.count("teleop") == 32 and "engaging" in states and "returning" in states
+    teleop = [s == "teleop" for s in steps["command_source"]]
+    assert teleop == list(steps["intervention"])
+    assert sum(teleop) == 32
+
+
+def test_assist_without_a_confidence_source_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--task", "cup_on_table", "--assist"]) == 2
+    assert "needs a confidence source" in capsys.readouterr().err
+    assert main(["--task", "cup_on_table", "--assist", "--trigger-script", "5-9",
+                 "--leader", "gello"]) == 2
+    assert "--leader-port and --gello-calibration" in capsys.readouterr().err
