@@ -348,6 +348,21 @@ class FrankaGripper:
             self._closed = close
             self.commands_sent += 1
 
+    def close(self) -> None:
+        """Stop a hand command in flight, wait for it, and drop the connection now.
+
+        franky's asynchronous hand commands run on their own thread; leaving one in
+        flight (or its future) to interpreter teardown can crash the process on exit.
+        """
+        with self._lock:
+            if self._future is not None:
+                with contextlib.suppress(Exception):
+                    self._gripper.stop()
+                with contextlib.suppress(Exception):
+                    self._future.wait(2.0)
+                self._future = None
+            self._gripper = None
+
     def wait(self, timeout: float) -> bool:
         """Block until the hand command in flight finishes (True) or `timeout` [s] passes."""
         with self._lock:

@@ -18,7 +18,7 @@ from typing import Any
 import zenoh
 
 from vlaconf.drivers.base import Frame, StaleFrameError
-from vlaconf.sim.hil_server import decode_frame
+from vlaconf.sim.hil_protocol import decode_frame
 
 log = logging.getLogger(__name__)
 

@@ -31,7 +31,7 @@ from vlaconf.policies.base import Policy
 from vlaconf.policies.experts import build_expert
 from vlaconf.runtime.clock import RealtimeClock
 from vlaconf.runtime.config import LoopConfig
-from vlaconf.sim.hil_server import SCENE_CAMERA, STATUS_VERSION, sim_key, zenoh_config
+from vlaconf.sim.hil_protocol import SCENE_CAMERA, STATUS_VERSION, sim_key, zenoh_config
 from vlaconf.sim.task_config import BaseTaskConfig
 from vlaconf.sim.world import SimWorld
 
@@ -129,6 +129,7 @@ class HwStack:
             cam.stop()
         if isinstance(self.env, HilEnvironment):
             self.env.close()
+        self.gripper.close()
         self.arm.close()
         if self.session is not None:
             self.session.close()  # type: ignore[no-untyped-call]

@@ -8,7 +8,7 @@ import struct
 import numpy as np
 import pytest
 
-from vlaconf.sim.hil_server import decode_frame, encode_frame
+from vlaconf.sim.hil_protocol import decode_frame, encode_frame
 
 
 def test_round_trip_keeps_pixels_depth_and_stamps() -> None:
