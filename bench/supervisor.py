@@ -1,6 +1,6 @@
 """Per-step cost of the safety filter on one target, including its swept path.
 
-    python bench/safety.py --robot fr3 --steps 3000
+    python bench/supervisor.py --robot fr3 --steps 3000
 
 Also plans Ruckig transitions from moving states (`transition_plan_*`).
 
