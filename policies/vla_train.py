@@ -91,7 +91,8 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
     batcher = Batcher(demos, norm, vocab, horizon=model.cfg.chunk, max_words=model.cfg.max_words)
     rng = np.random.default_rng(cfg.seed + step0)
     gen = torch.Generator().manual_seed(cfg.seed + step0)
-    provenance.update({"command": command, "seed": cfg.seed,
+    history = [*provenance.get("history", []), {"command": command, "from_step": step0}]
+    provenance.update({"command": command, "history": history, "seed": cfg.seed,
                        "demos": [str(d) for d in demo_dirs], "episodes": len(demos.tasks),
                        "steps_in_demos": len(demos), "tasks": sorted(set(demos.tasks)),
                        "batch": cfg.batch, "lr": cfg.lr, "bf16": cfg.bf16})
