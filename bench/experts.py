@@ -20,7 +20,7 @@ from vlaconf.runtime.loop import ControlLoop
 from vlaconf.runtime.sim_stack import build_policy, build_sim_stack
 from vlaconf.sim.task_config import load_task
 
-TASKS = ("cup_on_table", "duck_into_cooker")
+TASKS = ("cup_on_table", "duck_into_cooker", "fold_towel")
 
 
 def run_task(task_name: str, episodes: int, seed: int) -> tuple[float, list[int]]:
