@@ -7,7 +7,7 @@ PY="${PYTHON:-python3.11}"
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 # constraints/dev.txt pins torch==2.13.0, the CPU wheel; nothing may pull a CUDA build.
-.venv/bin/python -m pip install -q -c constraints/dev.txt -e '.[dev,franka]'
+.venv/bin/python -m pip install -q -c constraints/dev.txt -e '.[dev,franka,gello]'
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 .venv/bin/ruff check .
 .venv/bin/mypy -p vlaconf.runtime -p vlaconf.drivers -p vlaconf.supervisor -p vlaconf.confidence \
