@@ -349,17 +349,16 @@ class FrankaGripper:
             self.commands_sent += 1
 
     def close(self) -> None:
-        """Stop a hand command in flight, wait for it, and drop the connection now.
+        """Let a hand command in flight finish (at most 3 s), then drop the connection now.
 
         franky's asynchronous hand commands run on their own thread; leaving one in
         flight (or its future) to interpreter teardown can crash the process on exit.
+        It does not call `stop()`: against franky-sim that can block for good.
         """
         with self._lock:
             if self._future is not None:
                 with contextlib.suppress(Exception):
-                    self._gripper.stop()
-                with contextlib.suppress(Exception):
-                    self._future.wait(2.0)
+                    self._future.wait(3.0)
                 self._future = None
             self._gripper = None
 

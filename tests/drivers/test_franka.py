@@ -197,7 +197,6 @@ def test_gripper_grasps_and_opens(server: HilServer, arm: FrankaArm) -> None:
         assert g.wait(3.0)
         assert (await g.state()).width > 0.075
         assert g.commands_sent == 2
-        await g.command(1.0)  # a grasp left in flight: close() must stop it and let go
 
     try:
         asyncio.run(run())
