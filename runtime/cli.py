@@ -21,6 +21,7 @@ from vlaconf.configs.loader import ConfigError
 from vlaconf.drivers.base import DriverError
 from vlaconf.drivers.description import RobotDescription, load_robot
 from vlaconf.policies.base import Policy
+from vlaconf.policies.vla_checkpoint import VLACheckpointError
 from vlaconf.runtime.assist import AssistHook
 from vlaconf.runtime.config import LoopConfig, load_loop_config
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec
@@ -68,7 +69,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true",
                    help="run on the wall clock (physics on its own thread) instead of lockstep")
     p.add_argument("--policy", default="scripted", choices=POLICIES,
-                   help="policy to run (default: scripted, the task's scripted expert)")
+                   help="policy to run: scripted (default, the task's scripted expert) or builtin "
+                        "(the built-in VLA; no trained checkpoint ships yet, see docs/policy.md)")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="with --policy builtin: the built-in VLA's checkpoint (vlaconf-policy train)")
     p.add_argument("--robot-config", default="fr3",
                    help="robot name (configs/robots/<name>.yaml) or path (default fr3)")
     p.add_argument("--loop-config", default="default",
@@ -142,7 +146,7 @@ def _build(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConf
     """The robot side (sim in-process, or the real driver over the libfranka protocol)."""
     if args.robot == "sim":
         stack = build_sim_stack(robot, task, loop_cfg, realtime=args.realtime)
-        return stack, build_policy(args.policy, stack, robot)
+        return stack, build_policy(args.policy, stack, robot, args.checkpoint)
     from vlaconf.runtime.hw_stack import build_hw_policy, build_hw_stack
 
     hw = build_hw_stack(robot, task, loop_cfg, robot_ip=args.robot_ip, hil=not args.no_hil,
@@ -228,6 +232,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                    or args.gello_calibration is None):
         print("error: --leader gello needs --leader-port and --gello-calibration", file=sys.stderr)
         return 2
+    if (args.policy == "builtin") != (args.checkpoint is not None):
+        print("error: --policy builtin needs --checkpoint, and --checkpoint needs --policy builtin",
+              file=sys.stderr)
+        return 2
     if (args.robot == "fr3") != (args.robot_ip is not None):
         print("error: --robot fr3 needs --robot-ip, and --robot-ip needs --robot fr3",
               file=sys.stderr)
@@ -236,6 +244,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         results = asyncio.run(run(args, console))
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)  # plain: one greppable line
+        return 2
+    except VLACheckpointError as exc:  # a bad or missing policy checkpoint: nothing moved
+        print(f"checkpoint error: {exc}", file=sys.stderr)
         return 2
     except DriverError as exc:  # connection failures, a faulted arm: nothing more was sent
         print(f"error: {exc}", file=sys.stderr)

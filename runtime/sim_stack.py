@@ -8,6 +8,7 @@ The hardware composition (franky, pyrealsense2) lives beside it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -31,7 +32,7 @@ from vlaconf.supervisor.safety import SafetyFilter, SafetyFilterHook
 from vlaconf.teleop.leader import Leader
 from vlaconf.teleop.sim_leader import SimLeader
 
-POLICIES = ("scripted",)
+POLICIES = ("scripted", "builtin")
 
 
 class SimEnvironment:
@@ -139,7 +140,15 @@ def sim_leader(stack: SimStack, robot: RobotDescription) -> Leader:
     return SimLeader(build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame))
 
 
-def build_policy(name: str, stack: SimStack, robot: RobotDescription) -> Policy:
+def build_policy(name: str, stack: SimStack, robot: RobotDescription,
+                 checkpoint: Path | None = None) -> Policy:
+    """`scripted`: the task's expert; `builtin`: the built-in VLA from `checkpoint`."""
+    if name == "builtin":
+        if checkpoint is None:
+            raise ValueError("--policy builtin needs --checkpoint PATH (vlaconf-policy train)")
+        from vlaconf.policies.builtin_vla import BuiltinVLA
+
+        return BuiltinVLA(checkpoint, flow_steps=10, threads=1)
     if name == "scripted":
         return build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame)
     raise ValueError(f"unknown policy {name!r} (known: {', '.join(POLICIES)})")

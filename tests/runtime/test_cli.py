@@ -140,3 +140,11 @@ def test_assist_without_a_confidence_source_exits_2(capsys: pytest.CaptureFixtur
     assert main(["--task", "cup_on_table", "--assist", "--trigger-script", "5-9",
                  "--leader", "gello"]) == 2
     assert "--leader-port and --gello-calibration" in capsys.readouterr().err
+
+
+def test_builtin_policy_needs_its_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--task", "cup_on_table", "--policy", "builtin"]) == 2
+    assert "needs --checkpoint" in capsys.readouterr().err
+    missing = tmp_path / "none.safetensors"
+    assert main(["--task", "cup_on_table", "--policy", "builtin", "--checkpoint", str(missing)]) == 2
+    assert f"checkpoint error: {missing}: field '<file>': does not exist" in capsys.readouterr().err
