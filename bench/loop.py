@@ -4,9 +4,10 @@
 
 Physics runs on its own thread paced by the wall clock and the camera renders on
 its own thread (as on hardware, the loop never waits for a frame: the camera is
-read every cycle here, as a VLA policy would). `loop_overhead` is the loop's own
-work per cycle (observe, schedule, decide, command, record), excluding physics
-and policy inference. Prints `loop_overhead_p50_ms=`, `loop_overhead_p99_ms=`,
+read every cycle here, as a VLA policy would), and the safety filter checks every
+command as in `vlaconf-deploy`. `loop_overhead` is the loop's own work per cycle
+(observe, schedule, decide including the safety filter, command, record),
+excluding physics and policy inference. Prints `loop_overhead_p50_ms=`, `loop_overhead_p99_ms=`,
 `loop_overhead_p99_fraction_of_cycle=`, `starved_cycles=`, `overruns=`.
 """
 
@@ -23,7 +24,7 @@ from vlaconf.drivers.description import load_robot
 from vlaconf.runtime.config import LoopConfig
 from vlaconf.runtime.episode import EpisodeSpec
 from vlaconf.runtime.loop import ControlLoop
-from vlaconf.runtime.sim_stack import build_policy, build_sim_stack
+from vlaconf.runtime.sim_stack import build_hooks, build_policy, build_sim_stack
 from vlaconf.runtime.timing import CycleStats
 from vlaconf.sim.task_config import load_task
 
@@ -37,7 +38,8 @@ def main() -> None:
     stack = build_sim_stack(robot, task, cfg, realtime=True)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
                        policy=build_policy("scripted", stack, robot), clock=stack.clock,
-                       env=stack.env, config=cfg, record_images=True)
+                       env=stack.env, config=cfg, hooks=build_hooks(robot, cfg),
+                       record_images=True)
     total, overruns, sim_s, wall_s, episodes = CycleStats(), 0, 0.0, 0.0, 0
     reasons: list[str] = []
     t_end = time.perf_counter() + args.seconds
