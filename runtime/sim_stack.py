@@ -25,7 +25,7 @@ from vlaconf.runtime.config import LoopConfig
 from vlaconf.runtime.episode import LoopHook
 from vlaconf.sim.l515_model import NoiseModel
 from vlaconf.sim.scene import SCENE_CAMERA, WRIST_CAMERA
-from vlaconf.sim.task_config import CameraConfig, TaskConfig, WristCameraConfig
+from vlaconf.sim.task_config import StreamConfig, TaskConfig
 from vlaconf.sim.world import RealtimeRunner, SimWorld
 from vlaconf.supervisor.config import load_supervisor_config
 from vlaconf.supervisor.safety import SafetyFilter, SafetyFilterHook
@@ -84,7 +84,7 @@ def build_sim_stack(robot: RobotDescription, task: TaskConfig, loop: LoopConfig,
     gripper = MujocoGripper(world, max_width=robot.gripper_max_width,
                             max_speed=robot.gripper_max_speed)
     cameras: list[Camera] = []
-    configs: tuple[tuple[str, CameraConfig | WristCameraConfig], ...] = (
+    configs: tuple[tuple[str, StreamConfig], ...] = (
         (SCENE_CAMERA, task.cameras.scene), (WRIST_CAMERA, task.cameras.wrist))
     for name, cfg in configs:
         if cfg.enabled:
@@ -101,7 +101,7 @@ def build_sim_stack(robot: RobotDescription, task: TaskConfig, loop: LoopConfig,
                     env=SimEnvironment(world, runner))
 
 
-def _camera(world: SimWorld, name: str, cam: CameraConfig | WristCameraConfig,
+def _camera(world: SimWorld, name: str, cam: StreamConfig,
             realtime: bool) -> MujocoCamera:
     n = cam.noise
     return MujocoCamera(world, name, width=cam.width, height=cam.height, fps=cam.fps,

@@ -89,12 +89,10 @@ class SensorNoiseConfig(StrictModel):
     dropout: Annotated[float, Field(ge=0, le=0.5)] = 0.005  # fraction of depth pixels
 
 
-class CameraConfig(StrictModel):
-    """A camera looking from `pos` at `lookat`; vertical field of view in deg."""
+class StreamConfig(StrictModel):
+    """What every simulated camera has: its stream, rendering, timing and noise."""
 
     enabled: bool = True
-    pos: Vec3
-    lookat: Vec3
     # The L515's colour stream has a 70 x 43 deg field of view.
     fovy_deg: Annotated[float, Field(gt=5, lt=150)] = 43.0
     # Stream size [px]: the L515's colour default; depth is aligned to it.
@@ -115,13 +113,22 @@ class CameraConfig(StrictModel):
     # detailed "visual" ones on llvmpipe (2 vs 25-38 ms at 128 px) and look alike at policy
     # resolution; objects and the table are the same in both.
     detail: Literal["visual", "collision"] = "collision"
+
+
+class CameraConfig(StreamConfig):
+    """The scene camera (the L515), looking from `pos` at `lookat` [m, world frame]."""
+
+    pos: Vec3
+    lookat: Vec3
     # Per-episode camera pose shift (shifted suites): position and look-at point moved by up
     # to these distances [m], uniformly per axis, seeded by the episode.
     pos_jitter: Annotated[float, Field(ge=0, le=0.5)] = 0.0
     lookat_jitter: Annotated[float, Field(ge=0, le=0.5)] = 0.0
 
 
-class WristCameraConfig(StrictModel):
+class WristCameraConfig(StreamConfig):
+    """An optional small camera on the hand, looking along the approach direction."""
+
     enabled: bool = False
     fovy_deg: Annotated[float, Field(gt=5, lt=150)] = 70.0
     width: Annotated[int, Field(ge=16, le=1920)] = 160
@@ -129,11 +136,6 @@ class WristCameraConfig(StrictModel):
     render_width: Annotated[int, Field(ge=16, le=1920)] = 160
     render_height: Annotated[int, Field(ge=16, le=1080)] = 120
     depth: bool = False
-    fps: Annotated[float, Field(gt=0, le=120)] = 30.0
-    latency_s: Annotated[float, Field(ge=0, le=1.0)] = 0.035
-    noise: SensorNoiseConfig = SensorNoiseConfig()
-    max_render_hz: Annotated[float, Field(gt=0, le=120)] = 10.0
-    detail: Literal["visual", "collision"] = "collision"
 
 
 class CamerasConfig(StrictModel):
