@@ -54,7 +54,7 @@ class LockstepClock:
         return self._now()
 
     def start(self) -> None:
-        pass
+        """Nothing to start: lockstep time is the world's, advanced only by `tick`."""
 
     async def tick(self) -> None:
         self._advance(self.period)

@@ -55,7 +55,7 @@ class _Buffer:
         self.steps.append((row, frames))
 
     def end_episode(self, result: EpisodeResult) -> None:
-        pass
+        """The worker sends the buffered steps with the loop's result; nothing to do here."""
 
 
 @dataclass(frozen=True)
