@@ -34,7 +34,7 @@ from vlaconf.sim.duck_assets import (
     add_duck,
 )
 from vlaconf.sim.scene_handles import SceneHandles
-from vlaconf.sim.task_config import BaseTaskConfig, Range, Rgba, _check_range
+from vlaconf.sim.task_config import BaseTaskConfig, Range, Rgba
 
 Length = Annotated[float, Field(gt=0.0, le=0.3)]
 
@@ -54,8 +54,6 @@ class DuckConfig(StrictModel):
 
     @model_validator(mode="after")
     def _check(self) -> DuckConfig:
-        for name in ("x_range", "y_range", "yaw_range"):
-            _check_range(name, getattr(self, name))
         if 2 * self.body_half_size[1] > 0.07:
             raise ValueError(f"body_half_size[1] {self.body_half_size[1]} makes the duck wider "
                              "than 70 mm: the Franka Hand (80 mm) could not grasp it")
@@ -78,12 +76,6 @@ class CookerConfig(StrictModel):
     yaw_range: Range = [0.0, 0.0]
     pot_rgba: Rgba = [0.75, 0.75, 0.78, 1.0]
     lid_rgba: Rgba = [0.55, 0.56, 0.6, 1.0]
-
-    @model_validator(mode="after")
-    def _ranges(self) -> CookerConfig:
-        for name in ("x_range", "y_range", "yaw_range"):
-            _check_range(name, getattr(self, name))
-        return self
 
 
 class DuckSuccessConfig(StrictModel):

@@ -61,14 +61,6 @@ class TowelConfig(StrictModel):
         """Side length L [m]."""
         return (self.count - 1) * self.spacing
 
-    @model_validator(mode="after")
-    def _ranges(self) -> TowelConfig:
-        for name in ("x_range", "y_range", "yaw_range"):
-            r = getattr(self, name)
-            if r[0] > r[1]:
-                raise ValueError(f"{name} must be [low, high] with low <= high, got {r}")
-        return self
-
 
 class GraspConfig(StrictModel):
     """Finger pads and squeeze for thin cloth (this task's scene only)."""

@@ -10,20 +10,22 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, model_validator
+from pydantic import AfterValidator, Field, model_validator
 
 from vlaconf.configs.loader import StrictModel, builtin_path
 
 Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Rgba = Annotated[list[Annotated[float, Field(ge=0, le=1)]], Field(min_length=4, max_length=4)]
-Range = Annotated[list[float], Field(min_length=2, max_length=2)]
-Positive = Annotated[float, Field(gt=0)]
-
-
-def _check_range(name: str, r: list[float]) -> None:
+def _ordered(r: list[float]) -> list[float]:
     if r[0] > r[1]:
-        raise ValueError(f"{name} must be [low, high] with low <= high, got {r}")
+        raise ValueError(f"must be [low, high] with low <= high, got {r}")
+    return r
+
+
+# A [low, high] interval, checked where it is declared, so every error names its own key.
+Range = Annotated[list[float], Field(min_length=2, max_length=2), AfterValidator(_ordered)]
+Positive = Annotated[float, Field(gt=0)]
 
 
 class TableConfig(StrictModel):
@@ -47,11 +49,6 @@ class LightingConfig(StrictModel):
     scale_range: Range = [1.0, 1.0]
     tilt: Annotated[float, Field(ge=0, le=1.2)] = 0.0
 
-    @model_validator(mode="after")
-    def _range(self) -> LightingConfig:
-        _check_range("scale_range", self.scale_range)
-        return self
-
 
 class RegionConfig(StrictModel):
     """The black target area on the table."""
@@ -71,12 +68,6 @@ class CupConfig(StrictModel):
     yaw_range: Range = [-3.1416, 3.1416]
     # Colours the cup is drawn from; one per episode, chosen by the seed.
     colors: Annotated[list[Rgba], Field(min_length=1)]
-
-    @model_validator(mode="after")
-    def _ranges(self) -> CupConfig:
-        for name in ("x_range", "y_range", "yaw_range"):
-            _check_range(name, getattr(self, name))
-        return self
 
 
 class SensorNoiseConfig(StrictModel):

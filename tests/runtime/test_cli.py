@@ -35,7 +35,7 @@ def task_yaml(tmp_path: Path, change: dict[str, object], drop: str | None = None
         ({"cup.colour": [1, 0, 0, 1]}, "cup.colour", "unknown key"),
         ({"time_limit_s": "soon"}, "time_limit_s", "valid number"),
         ({"cup.radius": 0.5}, "cup.radius", "less than or equal"),
-        ({"cup.x_range": [0.7, 0.4]}, "cup", "low <= high"),
+        ({"cup.x_range": [0.7, 0.4]}, "cup.x_range", "low <= high"),
         ({"cameras.scene.width": 8}, "cameras.scene.width", "greater than or equal"),
     ],
 )

@@ -239,8 +239,8 @@ def test_unchanged_copy_loads(tmp_path: Path, task: DuckIntoCookerConfig) -> Non
     [
         (_set("duck", "wings", value=2), "duck.wings", "unknown key"),
         (_set("duck", "body_half_size", value=[0.03, 0.04, 0.02]), "duck", "70 mm"),
-        (_set("duck", "x_range", value=[0.6, 0.4]), "duck", "x_range"),
-        (_set("cooker", "yaw_range", value=[0.3, -0.3]), "cooker", "yaw_range"),
+        (_set("duck", "x_range", value=[0.6, 0.4]), "duck.x_range", "low <= high"),
+        (_set("cooker", "yaw_range", value=[0.3, -0.3]), "cooker.yaw_range", "low <= high"),
         (_set("cooker", "lid_max_open_deg", value=80), "cooker.lid_max_open_deg", "90"),
         (_set("cooker", "y_range", value=[0.1, 0.2]), "", "overlap"),
         (_set("success", "max_speed", value=0), "success.max_speed", "greater than 0"),

@@ -67,8 +67,9 @@ def _write(tmp_path: Path, edit: dict[str, object]) -> Path:
     ({"towel.spacing": -0.01}, "towel.spacing"),
     ({"towel.colors": []}, "towel.colors"),
     ({"towel.stiffness": 1.0}, "towel.stiffness"),
-    ({"success.area_ratio": [0.7, 0.3]}, "success"),
-    ({"towel.yaw_range": [0.5, -0.5]}, "towel"),
+    ({"success.area_ratio": [0.7, 0.3]}, "success.area_ratio"),
+    ({"success.area_ratio": [0.0, 0.5]}, "success"),
+    ({"towel.yaw_range": [0.5, -0.5]}, "towel.yaw_range"),
     ({"grasp.gripper_kp": 0}, "grasp.gripper_kp"),
 ])
 def test_config_errors_name_file_and_key(tmp_path: Path, edit: dict[str, object],

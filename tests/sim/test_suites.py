@@ -118,7 +118,7 @@ def test_bad_value_in_a_suite_names_the_suite_file(tmp_path: Path) -> None:
     (tmp_path / "cup_on_table").mkdir()
     bad = tmp_path / "cup_on_table" / "broken.yaml"
     bad.write_text("lighting:\n  scale_range: [2.0, 0.5]\n")
-    with pytest.raises(ConfigError, match=r"broken.yaml: lighting: .*low <= high"):
+    with pytest.raises(ConfigError, match=r"broken.yaml: lighting.scale_range: .*low <= high"):
         load_task_config(builtin_path("tasks", "cup_on_table"), "broken", suites_root=tmp_path)
     (tmp_path / "cup_on_table" / "rename.yaml").write_text("name: fold_towel\n")
     with pytest.raises(ConfigError, match="may not change the task name"):

@@ -236,7 +236,7 @@ def _delete(*keys: str) -> Any:
         (_set("cup", "radius", value="wide"), "cup.radius", "valid number"),
         (_set("time_limit_s", value=-1.0), "time_limit_s", "greater than 0"),
         (_set("region", "half_size", value=[0.1]), "region.half_size", "2"),
-        (_set("cup", "x_range", value=[0.6, 0.4]), "cup", "x_range"),
+        (_set("cup", "x_range", value=[0.6, 0.4]), "cup.x_range", "low <= high"),
         (_set("cameras", "scene", "fps", value=500), "cameras.scene.fps", "120"),
         (_delete("region",), "region", "required"),
     ],
