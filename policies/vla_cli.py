@@ -3,6 +3,8 @@
     python -m vlaconf.policies.vla_cli train --demos DIR [DIR ...] --out CKPT [--minutes M]
         [--resume] [--seed S] [--batch B] [--no-bf16] [--max-steps N] [--threads T]
     python -m vlaconf.policies.vla_cli info CKPT
+    python -m vlaconf.policies.vla_cli serve --policy CKPT [--host H] [--port P] [--flow-steps N]
+        [--threads T]    (openpi's websocket protocol, docs/openpi.md)
 """
 
 from __future__ import annotations
@@ -41,6 +43,12 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     i = sub.add_parser("info", help="print a checkpoint's header")
     i.add_argument("checkpoint", type=Path)
+    s = sub.add_parser("serve", help="serve a checkpoint over openpi's websocket protocol")
+    s.add_argument("--policy", type=Path, required=True, help="built-in VLA checkpoint")
+    s.add_argument("--host", default="127.0.0.1", help="bind address (0.0.0.0: the lab network)")
+    s.add_argument("--port", type=int, default=8000, help="TCP port (openpi's default; 0 = any)")
+    s.add_argument("--flow-steps", type=int, default=10, help="Euler steps per chunk")
+    s.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     return p
 
 
@@ -53,6 +61,15 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({"model": ck.model.cfg.to_json(), "parameters": n,
                               "vocab_words": len(ck.vocab), "camera": ck.camera,
                               "train": ck.train}, indent=2))
+            return 0
+        if args.cmd == "serve":
+            from .serve import serve_checkpoint  # the openpi extra (websockets, msgpack)
+
+            try:
+                serve_checkpoint(args.policy, host=args.host, port=args.port,
+                                 flow_steps=args.flow_steps, threads=args.threads)
+            except OSError as exc:  # the port is taken, or the address is not this machine's
+                raise ValueError(f"cannot serve on {args.host}:{args.port}: {exc}") from exc
             return 0
         if args.threads is not None:
             torch.set_num_threads(args.threads)
