@@ -289,3 +289,89 @@ def test_upstream_openpi_server_with_droid_velocities() -> None:
         with pytest.raises(PolicyServerError, match="model exploded"):
             p.infer(replace(obs, instruction="crash"))
         assert p.infer(obs).actions.shape == (10, 8)  # reconnected
+
+
+class _Taps:
+    """A LoopHook that keeps the features the loop hands on with each chunk."""
+
+    def __init__(self) -> None:
+        self.taps: list[Any] = []
+        self.commands: list[Any] = []
+
+    def on_episode_start(self, spec: Any) -> None:
+        pass
+
+    def on_chunk(self, output: Any, obs: Any) -> None:
+        self.taps.append(output.features)
+
+    def on_step(self, obs: Any, proposed: Any) -> Any:
+        self.commands.append(proposed)
+        return proposed
+
+    def on_episode_end(self, result: Any) -> None:
+        pass
+
+
+class _Dying:
+    """A project policy that works for `good` calls, then fails (a crashing model)."""
+
+    def __init__(self, inner: BuiltinVLA, good: int) -> None:
+        self.inner, self.good = inner, good
+
+    @property
+    def metadata(self) -> Any:
+        return self.inner.metadata
+
+    def reset(self, *, instruction: str, seed: int) -> None:
+        self.inner.reset(instruction=instruction, seed=seed)
+
+    def infer(self, obs: Any) -> Any:
+        self.good -= 1
+        if self.good < 0:
+            raise RuntimeError("CUDA error: an illegal memory access")
+        return self.inner.infer(obs)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("good", [None, 2])
+def test_remote_policy_in_a_lockstep_episode(good: int | None) -> None:
+    """The control loop runs the remote built-in VLA in the sim; features reach the hooks.
+    With a server whose policy fails on its third chunk, the episode ends held, and the
+    reason names the typed error."""
+    from vlaconf.drivers.description import load_robot
+    from vlaconf.runtime.config import LoopConfig
+    from vlaconf.runtime.episode import EpisodeSpec
+    from vlaconf.runtime.loop import ControlLoop
+    from vlaconf.runtime.sim_stack import build_sim_stack
+    from vlaconf.sim.task_config import load_task
+
+    ck = tiny_checkpoint()
+    robot, task = load_robot("fr3"), load_task("cup_on_table")
+    home = np.asarray(robot.home, np.float32)
+    ck.norm.action_low[:7], ck.norm.action_high[:7] = home - 0.05, home + 0.05
+
+    def make() -> Any:
+        inner = BuiltinVLA(ck, flow_steps=3)
+        return inner if good is None else _Dying(inner, good)
+
+    cfg = LoopConfig()
+    stack = build_sim_stack(robot, task, cfg, realtime=False)
+    hook = _Taps()
+    srv = PolicyServer(make, ServeConfig(port=0, image_mode="area", image_size=(320, 180)))
+    with ServerThread(srv) as th, _client(th.port) as policy:
+        loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
+                           policy=policy, clock=stack.clock, env=stack.env, config=cfg, hooks=[hook])
+        try:
+            spec = EpisodeSpec(index=0, seed=0, task=task.name, instruction=task.instruction,
+                               start_pose=robot.home, time_limit_s=2.0)
+            result = asyncio.run(loop.run_episode(spec))
+        finally:
+            loop.close()
+            stack.close()
+    if good is None:
+        assert result.reason == "time_limit" and len(hook.taps) >= 3
+        assert all(t.visual is not None and t.visual.shape == (4, 32) for t in hook.taps)
+    else:
+        assert result.reason.startswith("aborted: policy failed: PolicyServerError")
+        assert "illegal memory access" in result.reason
+        assert len(hook.taps) == 2  # the failed reply never became a chunk
