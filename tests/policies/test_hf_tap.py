@@ -170,9 +170,9 @@ def test_errors_name_what_is_wrong(llava: Any) -> None:
     with pytest.raises(ValueError, match=r"layer 4 not in 0..3"):
         HiddenStateTap(llava, HFTapConfig(layer=4))
     tap = HiddenStateTap(llava, HFTapConfig(layer=1, image=ImageTokenId(token_id=IMAGE_ID)))
-    with tap.record(llava_inputs()) as rec:
-        with pytest.raises(HFTapError, match="already active"), tap.record(llava_inputs()):
-            pass
+    with (tap.record(llava_inputs()) as rec, pytest.raises(HFTapError, match="already active"),
+          tap.record(llava_inputs())):
+        pass
     with pytest.raises(HFTapError, match="no forward pass"):
         _ = rec.features
     two = {k: torch.cat([v, v]) for k, v in llava_inputs().items()}
