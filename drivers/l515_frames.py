@@ -20,8 +20,8 @@ is; a stamp before the previous frame's is clamped to that one: timestamps never
 Drops. `Frame.index` is the colour frame number. A gap in a stream's frame numbers is
 counted in `dropped_color` / `dropped_depth` (frames the camera, USB or a full queue
 lost). A frameset missing an enabled stream (the syncer found no partner) is counted in
-`incomplete`; a frame number that does not advance in `out_of_order`; a colour frame
-paired with a depth frame already seen in `depth_repeats`. None of those is published.
+`incomplete`, a frame whose number does not advance (late, or repeated) in `out_of_order`;
+neither is published, so colour and depth of a `Frame` always come from one new capture.
 """
 
 from __future__ import annotations
@@ -55,8 +55,7 @@ class L515Stats:
     dropped_color: int = 0  # colour frame numbers never seen
     dropped_depth: int = 0  # depth frame numbers never seen
     incomplete: int = 0  # framesets missing colour, or depth when depth is on
-    out_of_order: int = 0  # frames whose number did not advance
-    depth_repeats: int = 0  # new colour frame with an old depth frame
+    out_of_order: int = 0  # frames whose number did not advance (late or repeated)
     unit_mismatch: int = 0  # depth frames whose own units differ from the device's
     host_stamped: int = 0  # frames stamped on arrival by the host, not by the camera
     future_stamps: int = 0  # capture times after now, clamped to now
@@ -127,11 +126,8 @@ class FramesetProcessor:
         if not color or (self.depth_scale is not None and not depth):
             s.incomplete += 1
             return None
-        if not color_new:
-            return None
-        if self.depth_scale is not None and not depth_new:
-            s.depth_repeats += 1
-            return None
+        if not color_new or (self.depth_scale is not None and not depth_new):
+            return None  # counted in `out_of_order`
         if depth and not self._units_ok(depth):
             return None
         timestamp = self._timestamp(color)
@@ -150,8 +146,7 @@ class FramesetProcessor:
         n = int(frame.get_frame_number())
         last = self._last[stream]
         if last is not None and n <= last:
-            if stream == "color" or n < last:  # an equal depth number is a repeat, counted by the caller
-                self.stats.out_of_order += 1
+            self.stats.out_of_order += 1
             return False
         if last is not None:
             gap = n - last - 1

@@ -289,6 +289,20 @@ def test_hardware_clock_frames_are_stamped_on_arrival(sw: SoftwareL515) -> None:
         cam.stop()
 
 
+def test_hardware_clock_frames_without_arrival_time_are_stamped_when_processed(sw: SoftwareL515) -> None:
+    """Played-back and software frames carry no arrival metadata: the host's clock on processing."""
+    cam = L515Camera(config(depth=False, align=False), context=sw.context())
+    cam.start()
+    try:
+        before = time.monotonic()
+        sw.inject(1, 123456.0, streams="c", domain=rs.timestamp_domain.hardware_clock)
+        wait_for(cam, delivered=1)
+        assert before <= latest(cam, 1.0).timestamp <= time.monotonic()
+        assert cam.stats.host_stamped == 1
+    finally:
+        cam.stop()
+
+
 def test_injected_drops_are_counted(live: tuple[SoftwareL515, L515Camera]) -> None:
     sw, cam = live
     t0 = now_ms() - 20 * PERIOD_MS
@@ -304,12 +318,13 @@ def test_injected_drops_are_counted(live: tuple[SoftwareL515, L515Camera]) -> No
     assert s.incomplete >= 3  # the first frames (the syncer is still learning) and 8, 10
     assert latest(cam, 5.0).index == 12
     before = s.delivered
-    for n in (12, 5):  # a repeat and a late frame: counted, never published
-        sw.inject(n, t0 + n * PERIOD_MS, streams="c")
+    sw.inject(12, t0 + 12 * PERIOD_MS, streams="c")  # a repeat and a late pair: counted, never published
+    sw.inject(5, t0 + 5 * PERIOD_MS)
     sw.inject(13, t0 + 13 * PERIOD_MS)
     wait_for(cam, delivered=before + 1)
     s = cam.stats
-    assert s.out_of_order >= 2 and latest(cam, 5.0).index == 13 and s.dropped_color == 3
+    assert s.out_of_order >= 3 and s.delivered == before + 1 and latest(cam, 5.0).index == 13
+    assert (s.dropped_color, s.dropped_depth) == (3, 3)
 
 
 def test_stale_frames_raise_naming_the_age(live: tuple[SoftwareL515, L515Camera]) -> None:
