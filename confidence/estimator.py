@@ -64,8 +64,12 @@ def pool_into(out: F32, states: F32 | None, mask: npt.NDArray[np.bool_] | None, 
     elif mask is None:
         np.sum(st, axis=0, out=out)
         out *= np.float32(1.0 / st.shape[0])
-    else:  # a matvec with the mask / count is ~3x cheaper than a masked mean in numpy
-        np.matmul(np.divide(mask, np.float32(np.count_nonzero(mask)), dtype=np.float32), st, out=out)
+    else:  # one matvec with the weights mask / count: ~3x cheaper than a masked mean in numpy
+        w = np.multiply(mask, np.float32(1.0 / np.count_nonzero(mask)), dtype=np.float32)
+        if st.dtype == np.float32:
+            np.dot(w, st, out=out)  # np.dot's out= wants the exact result type
+        else:
+            np.matmul(w, st, out=out)
 
 
 def pool(states: F32 | None, mask: npt.NDArray[np.bool_] | None, dim: int, name: str) -> F32:

@@ -1,12 +1,20 @@
 """Batch-1 numpy fast path of `VLAConfNet`, exact up to float32 rounding.
 
-Three exact rewrites make it cheap on one core:
+Exact rewrites make it cheap on one core:
 - the input normalisation is folded into the first linear maps;
-- M_mix's last Linear and W_proj's Linear (no activation between) are one matrix;
+- M_mix's last Linear and W_proj's Linear (no activation between) are one matrix,
+  with LayerNorm's mean subtraction folded in, and stacked with a copy scaled by
+  sqrt(proj_dim) * LN weight, so one matvec gives both the centred h and its affine;
 - the step conditioning depends only on k_hat in [0, K), so (1 + gamma), beta and
-  the gate, with the post-LN affine folded in, are tables of shape (K, nb, proj_dim);
-and the trained and prior branches run stacked (nb = 2) in one batched matmul.
+  the gate, with the post-LN affine folded in, are tables of shape (K, nb, 1, proj_dim);
+and the trained and prior branches run stacked (nb = 2) as block-diagonal matvecs.
 The prior's output normalisation is folded into its last coin layer.
+
+At these sizes numpy's per-call overhead, not arithmetic, is the cost (measured here:
+about 0.3 us for a ufunc on preallocated arrays, 0.5-0.7 us once a Python scalar or a
+fresh output is involved). So every operand is a preallocated array or view (no
+scalars, no temporaries), every op writes with `out=`, and weights are stored
+(in, out) so each matvec is `np.dot(x, W)`, OpenBLAS's faster gemv variant here.
 """
 
 from __future__ import annotations
@@ -93,12 +101,10 @@ def _f32(a: npt.NDArray[np.float64]) -> F32:
 class FastScorer:
     """s_k for one observation of pooled features, in numpy float32.
 
-    Branch activations are flat (nb * width,) vectors (the LayerNorm / FiLM section
-    works on (nb, proj_dim) views of them) and every per-branch Linear is one
-    block-diagonal matvec; biases ride along as a last weight column against a
-    constant 1 kept at the end of preallocated activation buffers. numpy's per-call
-    overhead (~0.5 us), not arithmetic, dominates at these sizes: a step is about 35
-    numpy calls. Not thread-safe (the buffers): one instance per control loop.
+    Activations are flat (nb * width,) buffers with a constant 1 at the end, so each
+    bias rides along as a last weight row; the LayerNorm / FiLM section works on
+    (nb, 1, proj_dim) views of them, where per-branch scalars broadcast as (nb, 1, 1).
+    A step is 28 numpy calls. Not thread-safe (the buffers): one instance per loop.
     """
 
     def __init__(self, net: VLAConfNet) -> None:
@@ -112,55 +118,91 @@ class FastScorer:
             prior["c2_w"] = prior["c2_w"] / sd[:, None]
             prior["c2_b"] = (prior["c2_b"] - mu) / sd
             brs.append(prior)
-        self.nb = nb = len(brs)
-        self._vl = vl = cfg.visual_dim + cfg.language_dim
-        pd = cfg.proj_dim
-        self._avg = np.full((pd, 1), 1.0 / pd, dtype=np.float32)
-        self._centre = _f32(np.eye(pd) - 1.0 / pd)
+        self.nb = len(brs)
+        self._vl = cfg.visual_dim + cfg.language_dim
+        self._weights(brs)
+        self._buffers()
+        if cfg.use_step:
+            self._tables(brs)
+
+    def _weights(self, brs: list[dict[str, npt.NDArray[np.float64]]]) -> None:
+        """(in [+ 1 for the bias], out) float32 weights of the stacked branches."""
+        cfg, pd = self.cfg, self.cfg.proj_dim
 
         def cat(key: str) -> npt.NDArray[np.float64]:
             return np.concatenate([b[key] for b in brs])
 
-        def aug(w: npt.NDArray[np.float64], bias: npt.NDArray[np.float64]) -> F32:
-            return _f32(np.concatenate([w, bias[:, None]], axis=1))
+        def aug(w: npt.NDArray[np.float64], bias: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+            return np.concatenate([w, bias[:, None]], axis=1)
 
-        self.s1_w, self.s1_b = _f32(cat("s1_w")), _f32(cat("s1_b"))
-        self.s2_w = aug(_block_diag([b["s2_w"] for b in brs]), cat("s2_b"))
+        self.s1_wt, self.s1_b = _f32(cat("s1_w").T), _f32(cat("s1_b"))
+        self.s2_wt = _f32(aug(_block_diag([b["s2_w"] for b in brs]), cat("s2_b")).T)
         # m1 = [W_vl | blockdiag(W_mx) | b] @ [vl; s2; 1]: the pooled input is shared.
-        w_vl = cat("vl_w")
-        self.m1_w = aug(np.concatenate([w_vl, _block_diag([b["mx_w"] for b in brs])], axis=1),
-                        cat("vl_b"))
+        w_m1 = np.concatenate([cat("vl_w"), _block_diag([b["mx_w"] for b in brs])], axis=1)
+        self.m1_wt = _f32(aug(w_m1, cat("vl_b")).T)
         centred = [_centre(b["pm_w"], b["pm_b"]) for b in brs]
-        self.pm_w = aug(_block_diag([w for w, _ in centred]), np.concatenate([c for _, c in centred]))
-        self.ln_w, self.ln_b = _f32(cat("ln_w")), _f32(cat("ln_b"))
-        self.c1_w = aug(_block_diag([b["c1_w"] for b in brs]), cat("c1_b"))
+        pm = aug(_block_diag([w for w, _ in centred]), np.concatenate([c for _, c in centred]))
+        # rows: the centred h, then sqrt(pd) * ln_w * h (the 1/sqrt(pd) of the mean is in the
+        # variance: sum instead of mean of squares, so inv_std needs no divide)
+        self.pm_wt = _f32(np.concatenate([pm, (np.sqrt(pd) * cat("ln_w"))[:, None] * pm]).T)
+        self.ln_b = _f32(cat("ln_b")).reshape(self.nb, 1, pd)
+        self.c1_wt = _f32(aug(_block_diag([b["c1_w"] for b in brs]), cat("c1_b")).T)
         # The branches' coin outputs are summed: [W_head | W_prior | b] @ [c1_h; c1_p; 1].
         c2_b = sum((b["c2_b"] for b in brs), np.zeros(cfg.coin_dim))
-        self.c2_w = aug(np.concatenate([b["c2_w"] for b in brs], axis=1), c2_b)
-        # activation buffers, each with a constant 1 at the end
-        self._h1 = np.ones(nb * cfg.state_hidden + 1, np.float32)
-        self._m_in = np.ones(vl + nb * cfg.state_hidden + 1, np.float32)
-        self._m1 = np.ones(nb * cfg.mix_hidden + 1, np.float32)
-        self._c_in = np.ones(nb * pd + 1, np.float32)
-        self._c1 = np.ones(nb * cfg.head_hidden + 1, np.float32)
-        # (nb, proj_dim) views for the LayerNorm / FiLM section
-        self.ln_w2, self.ln_b2 = self.ln_w.reshape(nb, pd), self.ln_b.reshape(nb, pd)
-        self._c_in2 = self._c_in[:-1].reshape(nb, pd)
-        if cfg.use_step:
-            # (K, nb, proj_dim) tables indexed by k_hat. beta is stored centred, since the
-            # post-affine LN subtracts the mean of (1 + gamma) * h + beta; (1 + gamma) and
-            # (1 - eta) share one table so one multiply gives both products with h.
-            def table(key: str) -> npt.NDArray[np.float64]:
-                return np.concatenate([b[key] for b in brs], axis=1).reshape(-1, nb, pd)
+        self.c2_wt = _f32(aug(np.concatenate([b["c2_w"] for b in brs], axis=1), c2_b).T)
 
-            self.t_gc = _f32(np.stack([table("t_g"), table("t_c")], axis=1))
-            t_b = table("t_b")
-            self.t_bc = _f32(t_b - t_b.mean(axis=2, keepdims=True))
-            self.t_ew, self.t_eb = _f32(table("t_ew")), _f32(table("t_eb"))
+    def _buffers(self) -> None:
+        """Activation buffers (constant 1 last), their views and constant operands."""
+        cfg, nb, pd = self.cfg, self.nb, self.cfg.proj_dim
+        sh, mh, hh = nb * cfg.state_hidden, nb * cfg.mix_hidden, nb * cfg.head_hidden
+        f32 = np.float32
+        self._s1, self._s2, self._mx, self._cz = (np.empty(n, f32) for n in (sh, sh, mh, hh))
+        self._z_sh, self._z_mh, self._z_hh = (np.zeros(n, f32) for n in (sh, mh, hh))
+        self._h1 = np.ones(sh + 1, f32)
+        self._m_in = np.ones(self._vl + sh + 1, f32)
+        self._m1 = np.ones(mh + 1, f32)
+        self._c_in = np.ones(nb * pd + 1, f32)
+        self._c1 = np.ones(hh + 1, f32)
+        self._h1_v, self._m_in_x, self._m1_v, self._c1_v = (
+            self._h1[:-1], self._m_in[self._vl : -1], self._m1[:-1], self._c1[:-1])
+        self._c_in3 = self._c_in[:-1].reshape(nb, 1, pd)
+        self._y = np.empty(2 * nb * pd, f32)  # [centred h | sqrt(pd) * ln_w * h]
+        y = self._y.reshape(2, nb, 1, pd)
+        self._p2, self._pw = y[0].reshape(nb, pd), y[1]
+        self._var = np.empty((nb, 1, 1), f32)  # per-branch inv_std, broadcast over (nb, 1, pd)
+        self._var1 = self._var.reshape(nb)
+        self._eps = np.full((nb, 1, 1), pd * _LN_EPS, f32)
+        self._neg_half = np.full((nb, 1, 1), -0.5, f32)
+        # without step conditioning the tanh writes straight into the coin head's input
+        self._h = np.empty((nb, 1, pd), f32) if cfg.use_step else self._c_in3
 
-    def _inv_std(self, hc: F32) -> F32:
-        """(nb, 1) LayerNorm 1/sqrt(var + eps) of already-centred (nb, n) rows."""
-        return cast(F32, ((hc * hc) @ self._avg + _LN_EPS) ** -0.5)
+    def _tables(self, brs: list[dict[str, npt.NDArray[np.float64]]]) -> None:
+        """(K, ..., nb, 1, proj_dim) step tables indexed by k_hat, and the FiLM buffers.
+
+        beta is stored centred, since the post-affine LN subtracts the mean of
+        (1 + gamma) * h + beta; (1 + gamma) and (1 - eta) share one table so one multiply
+        gives both products with h; t_ew carries the sqrt(pd) of the sum-based inv_std.
+        """
+        nb, pd = self.nb, self.cfg.proj_dim
+
+        def table(key: str) -> npt.NDArray[np.float64]:
+            return np.concatenate([b[key] for b in brs], axis=1).reshape(-1, nb, 1, pd)
+
+        self.t_gc = _f32(np.stack([table("t_g"), table("t_c")], axis=1))
+        t_b = table("t_b")
+        self.t_bc = _f32(t_b - t_b.mean(axis=3, keepdims=True))
+        self.t_ew, self.t_eb = _f32(np.sqrt(pd) * table("t_ew")), _f32(table("t_eb"))
+        self._centre = _f32(np.eye(pd) - 1.0 / pd)
+        self._gc = np.empty((2, nb, 1, pd), np.float32)
+        self._gc_g2, self._gc_c = self._gc[0].reshape(nb, pd), self._gc[1]
+        self._g = np.empty((nb, 1, pd), np.float32)
+        self._g2 = self._g.reshape(nb, pd)
+
+    def _inv_std(self, centred: F32) -> None:
+        """self._var = 1 / sqrt(sum(x^2) + pd * eps) per branch of already-centred (nb, pd) rows."""
+        np.vecdot(centred, centred, out=self._var1)
+        np.add(self._var, self._eps, out=self._var)
+        np.power(self._var, self._neg_half, out=self._var)
 
     @property
     def visual_in(self) -> F32:
@@ -178,29 +220,45 @@ class FastScorer:
         return self.coin_buffered(proprio, step)
 
     def coin_buffered(self, proprio: F32, step: int) -> F32:
-        """v_k (d,) with [h^v; h^l] already written to `visual_in` / `language_in`."""
-        h1, m_in, m1, c_in, c1 = self._h1, self._m_in, self._m1, self._c_in, self._c1
-        np.maximum(self.s1_w @ proprio + self.s1_b, 0.0, out=h1[:-1])
-        np.maximum(self.s2_w @ h1, 0.0, out=m_in[self._vl : -1])
-        np.maximum(self.m1_w @ m_in, 0.0, out=m1[:-1])
-        p = (self.pm_w @ m1).reshape(self.nb, -1)  # centred: the mean is folded into pm_w
-        h = np.tanh(p * self._inv_std(p) * self.ln_w2 + self.ln_b2)
+        """v_k (d,), a fresh array, with [h^v; h^l] already in `visual_in` / `language_in`."""
+        x = np.asarray(proprio, dtype=np.float32)
+        np.dot(x, self.s1_wt, out=self._s1)
+        np.add(self._s1, self.s1_b, out=self._s1)
+        np.maximum(self._s1, self._z_sh, out=self._h1_v)
+        np.dot(self._h1, self.s2_wt, out=self._s2)
+        np.maximum(self._s2, self._z_sh, out=self._m_in_x)
+        np.dot(self._m_in, self.m1_wt, out=self._mx)
+        np.maximum(self._mx, self._z_mh, out=self._m1_v)
+        np.dot(self._m1, self.pm_wt, out=self._y)
+        h = self._h
+        self._inv_std(self._p2)
+        np.multiply(self._pw, self._var, out=h)
+        np.add(h, self.ln_b, out=h)
+        np.tanh(h, out=h)
         if self.cfg.use_step:
-            k = min(max(int(step) - 1, 0), self.cfg.step_horizon - 1)
-            gc = self.t_gc[k] * h  # [(1 + gamma) * h, (1 - eta) * h]
-            g = gc[0] @ self._centre + self.t_bc[k]
-            np.add(self.t_ew[k] * (g * self._inv_std(g)) + self.t_eb[k], gc[1], out=self._c_in2)
-        else:
-            self._c_in2[:] = h
-        np.maximum(self.c1_w @ c_in, 0.0, out=c1[:-1])
-        return cast(F32, self.c2_w @ c1)
+            self._film(h, min(max(int(step) - 1, 0), self.cfg.step_horizon - 1))
+        np.dot(self._c_in, self.c1_wt, out=self._cz)
+        np.maximum(self._cz, self._z_hh, out=self._c1_v)
+        return cast(F32, np.dot(self._c1, self.c2_wt))
+
+    def _film(self, h: F32, k: int) -> None:
+        """Coin-head input eta * post_ln((1 + gamma) * h + beta) + (1 - eta) * h at k_hat = k."""
+        g, g2 = self._g, self._g2
+        np.multiply(self.t_gc[k], h, out=self._gc)  # [(1 + gamma) * h, (1 - eta) * h]
+        np.dot(self._gc_g2, self._centre, out=g2)
+        np.add(g, self.t_bc[k], out=g)
+        self._inv_std(g2)
+        np.multiply(g, self._var, out=g)
+        np.multiply(g, self.t_ew[k], out=g)
+        np.add(g, self.t_eb[k], out=g)
+        np.add(g, self._gc_c, out=self._c_in3)
 
     def score(self, vl: F32, proprio: F32, step: int) -> float:
         """s_k = ||v_k||^2 (a float, no unit) for one observation."""
         v = self.coin(vl, proprio, step)
-        return float(v @ v)
+        return float(np.dot(v, v))
 
     def score_buffered(self, proprio: F32, step: int) -> float:
         """s_k with the pooled inputs already in `visual_in` / `language_in`."""
         v = self.coin_buffered(proprio, step)
-        return float(v @ v)
+        return float(np.dot(v, v))
