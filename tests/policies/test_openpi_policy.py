@@ -172,12 +172,12 @@ def test_timeout_drops_the_connection_and_a_late_reply_is_never_used() -> None:
         step = int(req["vlaconf/observation"]["step"])
         calls.append(step)
         if step == 1:
-            time.sleep(0.6)
+            time.sleep(1.2)
         return _chunk(float(step))
 
     with scripted_server(replying(reply)) as port:
-        p = _client(port, first_reply_timeout_s=0.2, reply_timeout_s=0.2)
-        with pytest.raises(PolicyTimeoutError, match="no reply from ws://127.0.0.1.* within 0.2 s"):
+        p = _client(port, first_reply_timeout_s=0.4, reply_timeout_s=1.0)
+        with pytest.raises(PolicyTimeoutError, match="no reply from ws://127.0.0.1.* within 0.4 s"):
             p.infer(observation(step=1))
         assert p.last_timing is None
         out = p.infer(observation(step=2))

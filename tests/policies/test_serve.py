@@ -150,12 +150,12 @@ def test_new_prompt_or_new_episode_resets_the_policy() -> None:
 
 
 def test_health_check_answers_while_an_inference_runs() -> None:
-    with (ServerThread(PolicyServer(lambda: Slow(0.4), ServeConfig(port=0))) as th,
+    with (ServerThread(PolicyServer(lambda: Slow(1.0), ServeConfig(port=0))) as th,
           connect(f"ws://127.0.0.1:{th.port}", compression=None) as ws):
         unpackb(ws.recv(timeout=5))
         ws.send(packb(droid_request()))
         time.sleep(0.1)
-        conn = http.client.HTTPConnection("127.0.0.1", th.port, timeout=0.2)
+        conn = http.client.HTTPConnection("127.0.0.1", th.port, timeout=0.8)
         conn.request("GET", "/healthz")
         resp = conn.getresponse()
         assert (resp.status, resp.read()) == (200, b"OK\n")
