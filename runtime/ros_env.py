@@ -35,6 +35,13 @@ _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _RANGE_ENV = {"localhost": "LOCALHOST", "subnet": "SUBNET", "off": "OFF", "system_default": "SYSTEM_DEFAULT"}
 
 
+def check_namespace(v: str) -> str:
+    """`v` if it is an absolute ROS namespace like `/vlaconf/fr3`, else ValueError."""
+    if not v.startswith("/") or len(v) < 2 or not all(_NAME.fullmatch(p) for p in v.split("/")[1:]):
+        raise ValueError(f"not an absolute ROS namespace like /vlaconf/fr3: {v!r}")
+    return v
+
+
 class RosUnavailableError(RuntimeError):
     """rclpy or its middleware cannot be used in this process; the message says why and what to do."""
 
@@ -74,11 +81,7 @@ class RosBridgeConfig(StrictModel):
     @field_validator("namespace")
     @classmethod
     def _namespace(cls, v: str | None) -> str | None:
-        if v is not None:
-            parts = v.split("/")
-            if not v.startswith("/") or len(v) < 2 or not all(_NAME.fullmatch(p) for p in parts[1:]):
-                raise ValueError(f"not an absolute ROS namespace like /vlaconf/fr3: {v!r}")
-        return v
+        return None if v is None else check_namespace(v)
 
     @field_validator("node_name", "camera")
     @classmethod
