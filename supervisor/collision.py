@@ -4,7 +4,10 @@
 fingers locked fully open (the widest the hand gets, so the check is conservative),
 replaces every collision mesh by its convex hull (coal GJK on hulls: about 0.2 µs a
 pair, against 15 µs for BVH mesh traversal; a hull contains its mesh, so a hull check
-never misses a mesh contact), enables every pair of geometries on different bodies
+never misses a mesh contact). The hull is computed by qhull (`buildConvexHull`):
+`buildConvexRepresentation` only wraps the mesh itself as a "convex" object, and GJK's
+hill-climbing support search on a non-convex mesh missed contacts up to 2 cm deep and
+gave answers that depended on the previous query. It enables every pair of geometries on different bodies
 and removes the disabled pairs (the Panda's SRDF, or the FR3 file made by
 `gen_disabled_pairs`).
 
@@ -72,7 +75,7 @@ def build_arm_model(robot: RobotDescription) -> tuple[Any, Any]:
     for obj in gmodel.geometryObjects:
         shape = obj.geometry
         if isinstance(shape, coal.BVHModelBase):
-            shape.buildConvexRepresentation(False)
+            shape.buildConvexHull(True, "Qt")  # qhull; its return value is not a success flag
             obj.geometry = shape.convex
     return model, gmodel
 
