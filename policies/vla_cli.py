@@ -36,7 +36,7 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue from --out and its state")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--batch", type=int, default=64)
-    t.add_argument("--lr", type=float, default=3e-4)
+    t.add_argument("--lr", type=float, default=6e-4, help="peak AdamW learning rate")
     t.add_argument("--no-bf16", action="store_true", help="train in fp32")
     t.add_argument("--tap-layer", type=int, default=None, help="trunk layer of the FeatureTap")
     t.add_argument("--max-episodes", type=int, default=None, help="use at most N episodes")

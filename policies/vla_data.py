@@ -89,20 +89,67 @@ def _decode(path: Path, size: int) -> npt.NDArray[np.uint8]:
     return np.stack(frames) if frames else np.zeros((0, size, size, 3), np.uint8)
 
 
+def _runs(flags: npt.NDArray[np.bool_], min_len: int = 2) -> list[tuple[int, int]]:
+    """[start, end) of each run of True at least `min_len` long."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], flags.astype(np.int8), [0]])))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True) if b - a >= min_len]
+
+
+def _read_episode(root: Path, info: dict[str, Any], index: int, length: int, camera: str,
+                  image_size: int, corrections: bool
+                  ) -> tuple[F32, F32, npt.NDArray[np.uint8], list[tuple[int, int]]]:
+    """One episode's state, action, frames and the [start, end) row ranges to train on."""
+    chunk, file = index // info["chunks_size"], index % info["chunks_size"]
+    data_path = root / info["data_path"].format(chunk_index=chunk, file_index=file)
+    video_path = root / info["video_path"].format(video_key=camera, chunk_index=chunk,
+                                                  file_index=file)
+    columns = ["observation.state", "action", *(["intervention"] if corrections else [])]
+    have = set(pq.read_schema(data_path).names)
+    for name in columns:
+        if name not in have:
+            raise DemoFormatError(f"{data_path}: field {name!r}: column missing")
+    steps = pq.read_table(data_path, columns=columns)
+    s = np.asarray(steps.column("observation.state").to_pylist(), np.float32)
+    a = np.asarray(steps.column("action").to_pylist(), np.float32)
+    f = _decode(video_path, image_size)
+    if not (len(s) == len(a) == len(f) == length):
+        raise DemoFormatError(f"{data_path}: field '<rows>': {len(s)} steps, "
+                              f"{len(f)} frames, metadata says {length}")
+    # A recording ends on a 'hold' row whose action is NaN (no command): rows from the
+    # first non-finite one on are not used.
+    bad = ~(np.isfinite(s).all(1) & np.isfinite(a).all(1))
+    n = int(np.argmax(bad)) if bad.any() else length
+    if corrections:
+        flags = np.asarray(steps.column("intervention").to_pylist(), bool)[:n]
+        ranges = _runs(flags)
+    else:
+        ranges = [(0, n)] if n >= 2 else []
+    return s, a, f, ranges
+
+
 def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
-               max_episodes: int | None = None) -> DemoSet:
-    """Successful (or unlabelled, uninterrupted) episodes of every dataset in `roots`."""
+               max_episodes: int | None = None, corrections: tuple[Path, ...] = ()) -> DemoSet:
+    """Successful (or unlabelled, uninterrupted) episodes of every dataset in `roots`.
+
+    Datasets in `corrections` (also listed in `roots` or not) are assisted rollouts
+    (DAgger): from them only the runs of consecutive `intervention` rows are used, each
+    as an episode of its own, whatever the episode's outcome: the expert's commands
+    from states the policy itself reached.
+    """
     frames, states, actions, ends, instr = [], [], [], [], []
     instructions: list[str] = []
     tasks: list[str] = []
     total = 0
-    for root in roots:
+    fix = {Path(c).resolve() for c in corrections}
+    for root in [*roots, *(c for c in corrections if Path(c).resolve() not in
+                            {Path(r).resolve() for r in roots})]:
         info_path = root / "meta" / "info.json"
         if not info_path.is_file():
             raise DemoFormatError(f"{info_path}: field '<file>': missing (not a dataset?)")
         info = json.loads(info_path.read_text())
         if camera not in info.get("features", {}):
             raise DemoFormatError(f"{info_path}: field 'features.{camera}': missing")
+        is_fix = Path(root).resolve() in fix
         ep_files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         for ep_path in ep_files:
             table = pq.read_table(ep_path)
@@ -111,37 +158,22 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
                        _col(table, "success", ep_path), _col(table, "interrupted", ep_path),
                        strict=True)
             for index, length, text, task, success, interrupted in rows:
-                if success is False or interrupted or length < 2:
+                if (success is False and not is_fix) or interrupted or length < 2:
                     continue
                 if max_episodes is not None and len(tasks) >= max_episodes:
                     break
-                chunk, file = index // info["chunks_size"], index % info["chunks_size"]
-                data_path = root / info["data_path"].format(chunk_index=chunk, file_index=file)
-                video_path = root / info["video_path"].format(
-                    video_key=camera, chunk_index=chunk, file_index=file)
-                steps = pq.read_table(data_path, columns=["observation.state", "action"])
-                s = np.asarray(steps.column("observation.state").to_pylist(), np.float32)
-                a = np.asarray(steps.column("action").to_pylist(), np.float32)
-                f = _decode(video_path, image_size)
-                if not (len(s) == len(a) == len(f) == length):
-                    raise DemoFormatError(f"{data_path}: field '<rows>': {len(s)} steps, "
-                                          f"{len(f)} frames, metadata says {length}")
-                # A recording ends on a 'hold' row whose action is NaN (no command): cut the
-                # episode at its first non-finite row.
-                bad = ~(np.isfinite(s).all(1) & np.isfinite(a).all(1))
-                n = int(np.argmax(bad)) if bad.any() else length
-                if n < 2:
-                    continue
-                s, a, f, length = s[:n], a[:n], f[:n], n
+                s, a, f, ranges = _read_episode(root, info, index, length, camera, image_size,
+                                                is_fix)
                 if text not in instructions:
                     instructions.append(text)
-                total += length
-                frames.append(f)
-                states.append(s)
-                actions.append(a)
-                ends.append(np.full(length, total, np.int64))
-                instr.append(np.full(length, instructions.index(text), np.int64))
-                tasks.append(task)
+                for lo, hi in ranges:
+                    total += hi - lo
+                    frames.append(f[lo:hi])
+                    states.append(s[lo:hi])
+                    actions.append(a[lo:hi])
+                    ends.append(np.full(hi - lo, total, np.int64))
+                    instr.append(np.full(hi - lo, instructions.index(text), np.int64))
+                    tasks.append(task)
     if not tasks:
         raise DemoFormatError(f"{', '.join(map(str, roots))}: field 'episodes': no usable "
                               "episode (successful and not interrupted)")

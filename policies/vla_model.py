@@ -1,8 +1,10 @@
 """The built-in VLA: a small flow-matching vision-language-action model in torch.
 
 Tokens (batch B, width D = `d_model`):
-  visual: a 4-conv stride-2 stem turns a (B, 3, S, S) image in [0, 1] (S = `image_size`,
-    128 by default) into (S/16)^2 patch tokens (64 at 128x128);
+  visual: a stem of stride-2 convs turns a (B, 3, S, S) image in [0, 1] (S = `image_size`,
+    64 by default) into (S/P)^2 patch tokens (P = `patch`; 64 tokens at 64 px, P = 8);
+  keypoints: a spatial softmax over the first conv's stride-2 map gives K expected
+    (x, y) positions, embedded into the head's context (not a trunk token);
   language: a learned embedding over a word vocabulary (built from the shipped task
     instructions and paraphrases, `vlaconf.policies.vla_vocab`), `max_words` tokens with a
     validity mask (unknown words map to <unk>, padding is masked out of attention);
@@ -16,6 +18,7 @@ v = x - noise); sampling integrates N Euler steps from t = 0 (noise) to 1.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
@@ -31,9 +34,13 @@ ACTION_DIM = 8
 class VLAConfig:
     """Model shape. `chunk`: H rows per action chunk; `tap_layer` in 0..n_layers."""
 
-    image_size: int = 128
-    stem_channels: tuple[int, ...] = (32, 64, 128)
-    d_model: int = 256
+    # 64 px, 8 px patches: 64 visual tokens. On two CPU cores the training rate, not the
+    # resolution, limited the 128 px / 16 px model (FACTS.md): at 64 px the cup is still
+    # a 3 x 5 px blob, which the keypoints locate to well under a pixel.
+    image_size: int = 64
+    patch: int = 8  # 8 or 16 px: stride-2 conv blocks of `stem_channels`, then one to d_model
+    stem_channels: tuple[int, ...] = (32, 64)
+    d_model: int = 128  # 2.2x the training rate of d = 256 on two cores
     n_layers: int = 4
     n_heads: int = 4
     ff_mult: int = 4
@@ -45,12 +52,21 @@ class VLAConfig:
     time_dim: int = 64
     tap_layer: int = 4
     dropout: float = 0.0
+    # Spatial-softmax keypoints over the first stem block's stride-2 feature map (0 = off).
+    # The expected (x, y) of each learned map localises objects to a fraction of a cell;
+    # mean-pooled tokens alone could not place the gripper on a 7 cm cup from a few
+    # thousand demo frames (2 % success). They enter the head's context only.
+    keypoints: int = 32
 
     def __post_init__(self) -> None:
-        if self.image_size % 16:
-            raise ValueError(f"image_size must be a multiple of 16, got {self.image_size}")
-        if len(self.stem_channels) != 3:
-            raise ValueError("stem_channels must list the first 3 conv widths")
+        if self.patch not in (8, 16):
+            raise ValueError(f"patch must be 8 or 16, got {self.patch}")
+        if self.image_size % self.patch:
+            raise ValueError(f"image_size must be a multiple of patch {self.patch}, "
+                             f"got {self.image_size}")
+        want = 2 if self.patch == 8 else 3
+        if len(self.stem_channels) != want:
+            raise ValueError(f"stem_channels must list {want} conv widths for patch {self.patch}")
         if not 0 <= self.tap_layer <= self.n_layers:
             raise ValueError(f"tap_layer {self.tap_layer} not in 0..{self.n_layers}")
         if self.d_model % self.n_heads:
@@ -58,7 +74,7 @@ class VLAConfig:
 
     @property
     def n_visual(self) -> int:
-        return (self.image_size // 16) ** 2
+        return (self.image_size // self.patch) ** 2
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -79,7 +95,8 @@ class VLAConfig:
 
 @dataclass(frozen=True)
 class TrunkOutput:
-    """context: (B, 2D) head conditioning; visual, language: (B, N, D) states at the tap
+    """context: (B, C) head conditioning (mean visual state, proprio state and, with
+    keypoints, their embedding: C = 3D, else 2D); visual, language: (B, N, D) states at the tap
     layer; language_mask: (B, N_l) bool, True = valid word."""
 
     context: Tensor
@@ -103,13 +120,21 @@ class VLAModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        c1, c2, c3 = cfg.stem_channels
-        layers: list[nn.Module] = []
-        for cin, cout in ((3, c1), (c1, c2), (c2, c3)):
-            layers += [nn.Conv2d(cin, cout, 4, stride=2, padding=1), nn.GroupNorm(8, cout),
-                       nn.GELU()]
-        layers.append(nn.Conv2d(c3, d, 4, stride=2, padding=1))
-        self.stem = nn.Sequential(*layers)
+        def block(cin: int, cout: int) -> list[nn.Module]:
+            return [nn.Conv2d(cin, cout, 4, stride=2, padding=1), nn.GroupNorm(8, cout), nn.GELU()]
+
+        chans = cfg.stem_channels
+        self.stem_fine = nn.Sequential(*block(3, chans[0]))  # stride 2: the keypoints' map
+        rest: list[nn.Module] = []
+        for cin, cout in itertools.pairwise(chans):
+            rest += block(cin, cout)
+        self.stem = nn.Sequential(*rest, nn.Conv2d(chans[-1], d, 4, stride=2, padding=1))
+        k = cfg.keypoints
+        self.keypoint_maps = nn.Conv2d(chans[0], k, 1) if k else None
+        self.keypoint_proj = nn.Sequential(nn.Linear(2 * k, d), nn.GELU(), nn.Linear(d, d)) if k else None
+        side = cfg.image_size // 2
+        grid = (torch.arange(side, dtype=torch.float32) + 0.5) / side * 2.0 - 1.0
+        self.register_buffer("_grid", grid, persistent=False)
         self.visual_pos = nn.Parameter(torch.randn(1, cfg.n_visual, d) * 0.02)
         self.word_emb = nn.Embedding(cfg.vocab_size, d)
         self.word_pos = nn.Parameter(torch.randn(1, cfg.max_words, d) * 0.02)
@@ -122,18 +147,36 @@ class VLAModel(nn.Module):
         self.final_norm = nn.LayerNorm(d)
         flat = cfg.chunk * ACTION_DIM
         head: list[nn.Module] = []
-        width = flat + cfg.time_dim + 2 * d
+        width = flat + cfg.time_dim + self.context_dim
         for _ in range(cfg.head_layers - 1):
             head += [nn.Linear(width, cfg.head_hidden), nn.GELU()]
             width = cfg.head_hidden
         head.append(nn.Linear(width, flat))
         self.head = nn.Sequential(*head)
 
+    @property
+    def context_dim(self) -> int:
+        return (3 if self.cfg.keypoints else 2) * self.cfg.d_model
+
+    def _keypoints(self, fine: Tensor) -> Tensor:
+        """(B, C, S/2, S/2) stride-2 features -> (B, D) embedding of the K expected (x, y)
+        in [-1, 1] image coordinates of a softmax over each keypoint map."""
+        assert self.keypoint_maps is not None and self.keypoint_proj is not None
+        maps = self.keypoint_maps(fine).float()
+        b, k, h, w = maps.shape
+        prob = torch.softmax(maps.flatten(2), dim=-1).view(b, k, h, w)
+        grid = self._grid
+        assert isinstance(grid, Tensor)
+        xy = torch.cat([(prob.sum(2) * grid).sum(-1), (prob.sum(3) * grid).sum(-1)], dim=-1)
+        out: Tensor = self.keypoint_proj(xy.to(fine.dtype))
+        return out
+
     def trunk(self, image: Tensor, words: Tensor, word_mask: Tensor, state: Tensor) -> TrunkOutput:
         """image (B, 3, S, S) float in [0, 1]; words (B, W) int64; word_mask (B, W) bool;
         state (B, 8) normalised. One pass; the tap is read from the same pass."""
         cfg = self.cfg
-        v = self.stem(image * 2.0 - 1.0).flatten(2).transpose(1, 2) + self.visual_pos
+        fine = self.stem_fine(image * 2.0 - 1.0)
+        v = self.stem(fine).flatten(2).transpose(1, 2) + self.visual_pos
         w = self.word_emb(words) + self.word_pos[:, : words.shape[1]]
         p = self.proprio(state)[:, None, :]
         x = torch.cat([v + self.type_emb[0], w + self.type_emb[1], p + self.type_emb[2]], dim=1)
@@ -148,12 +191,15 @@ class VLAModel(nn.Module):
             if i + 1 == cfg.tap_layer:
                 tapped = x
         x = self.final_norm(x)
-        context = torch.cat([x[:, :nv].mean(dim=1), x[:, -1]], dim=-1)
+        parts = [x[:, :nv].mean(dim=1), x[:, -1]]
+        if self.cfg.keypoints:
+            parts.append(self._keypoints(fine).to(x.dtype))
+        context = torch.cat(parts, dim=-1)
         return TrunkOutput(context=context, visual=tapped[:, :nv],
                            language=tapped[:, nv: nv + nw], language_mask=word_mask)
 
     def velocity(self, x_t: Tensor, t: Tensor, context: Tensor) -> Tensor:
-        """x_t (B, H, 8) noisy normalised chunk; t (B,) in [0, 1]; context (B, 2D) -> (B, H, 8)."""
+        """x_t (B, H, 8) noisy normalised chunk; t (B,) in [0, 1]; context (B, C) -> (B, H, 8)."""
         b = x_t.shape[0]
         h = torch.cat([x_t.reshape(b, -1), _time_embedding(t, self.cfg.time_dim).to(x_t.dtype),
                        context.to(x_t.dtype)], dim=-1)
@@ -178,7 +224,7 @@ class VLAModel(nn.Module):
     @torch.no_grad()
     def sample(self, context: Tensor, steps: int, generator: torch.Generator | None = None
                ) -> Tensor:
-        """Integrate the velocity field from noise: context (B, 2D) -> (B, H, 8) normalised."""
+        """Integrate the velocity field from noise: context (B, C) -> (B, H, 8) normalised."""
         b = context.shape[0]
         x = torch.randn((b, self.cfg.chunk, ACTION_DIM), generator=generator,
                         device=context.device)

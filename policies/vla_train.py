@@ -1,13 +1,14 @@
 """Training loop of the built-in VLA: time-bounded behaviour cloning with flow matching.
 
-AdamW (linear warm-up, then constant), gradient clipping at 1, optional bf16 autocast
-on CPU (FACTS.md: about 1.9x the fp32 rate on this CPU), random +-4 px image shifts. A
+AdamW (linear warm-up, then cosine decay over the budget), gradient clipping at 1,
+optional bf16 autocast on CPU (FACTS.md: about 1.9x the fp32 rate on this CPU). A
 checkpoint plus its training state (`vla_checkpoint`) is written every `save_every_s`
 and at the end, so `resume=True` continues an interrupted or extended run.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -32,7 +33,12 @@ class TrainConfig:
     minutes: float | None = 20.0
     max_steps: int | None = None
     batch: int = 64
-    lr: float = 3e-4
+    lr: float = 6e-4
+    final_lr_frac: float = 0.1  # cosine decay to lr/10 at the end of the budget
+    # Random image shift [px]. Off by default: the camera is fixed, so an object's pixel
+    # position *is* its table position; a +-4 px shift at 128 px taught the model that
+    # the cup may be 4 cm from where it is seen.
+    shift_px: int = 0
     weight_decay: float = 1e-4
     warmup_steps: int = 100
     bf16: bool = True
@@ -59,8 +65,12 @@ class TrainResult:
     checkpoint: Path
 
 
-def _lr(step: int, cfg: TrainConfig) -> float:
-    return cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
+def _lr(step: int, cfg: TrainConfig, frac: float) -> float:
+    """Linear warm-up over `warmup_steps`, then cosine from `lr` to `lr * final_lr_frac`
+    over the run's budget (frac = share of the budget used: time or steps)."""
+    warm = min(1.0, (step + 1) / max(1, cfg.warmup_steps))
+    cos = 0.5 * (1.0 + math.cos(math.pi * min(max(frac, 0.0), 1.0)))
+    return cfg.lr * warm * (cfg.final_lr_frac + (1.0 - cfg.final_lr_frac) * cos)
 
 
 def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = False,
@@ -88,7 +98,8 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
     if resume and ck.train_state_path(out).is_file():
         progress.update(ck.load_train_state(out, opt, model))
     step0, samples0 = int(progress["step"]), int(progress["samples"])
-    batcher = Batcher(demos, norm, vocab, horizon=model.cfg.chunk, max_words=model.cfg.max_words)
+    batcher = Batcher(demos, norm, vocab, horizon=model.cfg.chunk, max_words=model.cfg.max_words,
+                      shift=cfg.shift_px)
     rng = np.random.default_rng(cfg.seed + step0)
     gen = torch.Generator().manual_seed(cfg.seed + step0)
     history = [*provenance.get("history", []), {"command": command, "from_step": step0}]
@@ -120,8 +131,11 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                                                   or step - step0 < cfg.max_steps):
             idx = rng.integers(0, len(demos), size=cfg.batch)
             b = batcher.batch(idx, rng)
+            now = time.perf_counter()
+            frac = max((now - start) / (deadline - start) if cfg.minutes is not None else 0.0,
+                       (step - step0) / cfg.max_steps if cfg.max_steps else 0.0)
             for g in opt.param_groups:
-                g["lr"] = _lr(step, cfg)
+                g["lr"] = _lr(step, cfg, frac)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss = model.loss(b["image"], b["words"], b["word_mask"], b["state"],
                                   b["actions"], b["action_valid"], generator=gen)

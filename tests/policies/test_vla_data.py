@@ -21,7 +21,9 @@ INSTR = "put the cup on the black area of the table"
 
 
 def write_demos(root: Path, lengths: tuple[int, ...] = (12, 9, 7),
-                success: tuple[bool, ...] = (True, False, True)) -> None:
+                success: tuple[bool, ...] = (True, False, True),
+                teleop: tuple[range, ...] = ()) -> None:
+    """teleop: per episode, the steps recorded as interventions (source 'teleop')."""
     key = VideoKey(name="observation.images.scene", height=48, width=64)
     with DatasetWriter(root, schema=base_schema(), fps=15, robot_type="fr3",
                        video_keys=(key,)) as w:
@@ -35,9 +37,11 @@ def write_demos(root: Path, lengths: tuple[int, ...] = (12, 9, 7),
                 if last:
                     a[:] = np.nan
                 frame = np.full((48, 64, 3), 20 * i % 255, np.uint8)
+                helped = e < len(teleop) and i in teleop[e] and not last
+                source = "hold" if last else "teleop" if helped else "policy"
                 w.add_step({"observation.state": q, "action": a, "elapsed_s": i / 15,
-                            "command_source": "hold" if last else "policy",
-                            "cycle_time_ms": 1.0, "starved": False, "intervention": False},
+                            "command_source": source,
+                            "cycle_time_ms": 1.0, "starved": False, "intervention": helped},
                            frames={"observation.images.scene": frame})
             w.end_episode(success=ok, first_success_step=n - 1 if ok else None)
 
@@ -113,3 +117,36 @@ def test_cli_train_and_info(tmp_path: Path, demo_dir: Path, capsys: pytest.Captu
     assert '"parameters"' in capsys.readouterr().out
     assert main(["info", str(tmp_path / "missing.safetensors")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_corrections_keep_only_intervention_runs(tmp_path: Path, demo_dir: Path) -> None:
+    fix = tmp_path / "dagger"
+    # episode 0: two runs (2-4, 8-9) and a lone row (6, too short to train on); episode 1
+    # failed but its run (0-3) is still the expert's correction; episode 2: none.
+    write_demos(fix, teleop=(range(2, 5), range(0, 4), range(0)))
+    none = tmp_path / "unhelped"
+    write_demos(none)
+    with pytest.raises(DemoFormatError, match="no usable"):
+        load_demos([], 32, corrections=(none,))  # rollouts without interventions add nothing
+    d = load_demos([demo_dir], 32, corrections=(fix,))
+    base = load_demos([demo_dir], 32)
+    assert len(d) == len(base) + 3 + 4
+    extra = slice(len(base), None)
+    np.testing.assert_allclose(d.state[extra][:3, 0], [0.02, 0.03, 0.04], atol=1e-6)
+    np.testing.assert_allclose(d.state[extra][3:, 0], [0.1, 0.11, 0.12, 0.13], atol=1e-6)
+    # each run is its own episode: chunks never run past it
+    idx, valid = d.chunk_indices(4)
+    first = len(base)
+    assert idx[first].tolist() == [first, first + 1, first + 2, first + 2]
+    assert valid[first].tolist() == [True, True, True, False]
+
+
+def test_corrections_need_the_intervention_column(tmp_path: Path) -> None:
+    root = tmp_path / "old"
+    write_demos(root)
+    import pyarrow.parquet as pq
+
+    data = sorted((root / "data").rglob("*.parquet"))[0]
+    pq.write_table(pq.ParquetFile(data).read().drop_columns(["intervention"]), data)
+    with pytest.raises(DemoFormatError, match="intervention"):
+        load_demos([], 32, corrections=(root,))

@@ -7,7 +7,7 @@ import torch
 
 from vlaconf.policies.vla_model import VLAConfig, VLAModel
 
-TINY = VLAConfig(image_size=32, stem_channels=(8, 8, 16), d_model=32, n_layers=2, n_heads=2,
+TINY = VLAConfig(image_size=16, stem_channels=(8, 16), d_model=32, n_layers=2, n_heads=2,
                  ff_mult=2, vocab_size=20, max_words=6, chunk=16, head_hidden=256, time_dim=16,
                  tap_layer=1)
 
@@ -30,22 +30,22 @@ def test_trunk_shapes_and_default_size() -> None:
     torch.manual_seed(0)
     m = VLAModel(TINY)
     out = m.trunk(**_inputs(3))
-    assert out.visual.shape == (3, 4, 32)  # 32 px / 16 -> 2 x 2 patch tokens
+    assert out.visual.shape == (3, 4, 32)  # 16 px / 8 -> 2 x 2 patch tokens
     assert out.language.shape == (3, 6, 32)
     assert out.language_mask.shape == (3, 6) and out.language_mask[:, :3].all()
-    assert out.context.shape == (3, 64)
+    assert out.context.shape == (3, 96)  # mean visual, proprio, keypoints: 3 x 32
     v = m.velocity(torch.randn(3, 16, 8), torch.rand(3), out.context)
     assert v.shape == (3, 16, 8)
     full = VLAConfig()
     assert full.n_visual == 64 and full.max_words == 16 and full.chunk == 16
     n = sum(p.numel() for p in VLAModel(full).parameters())
-    assert 4.0e6 < n < 5.2e6  # FACTS.md's probed 4.65 M-parameter shape
+    assert 1.4e6 < n < 2.0e6  # d = 128: 1.6 M parameters (docs/policy.md)
 
 
 def test_tap_is_the_configured_layer_output() -> None:
     torch.manual_seed(0)
     for layer in (0, 1, 2):
-        m = VLAModel(VLAConfig(**{**TINY.to_json(), "stem_channels": (8, 8, 16),
+        m = VLAModel(VLAConfig(**{**TINY.to_json(), "stem_channels": (8, 16),
                                   "tap_layer": layer})).eval()
         seen: list[torch.Tensor] = []
         hooks = [lyr.register_forward_hook(lambda _m, _i, o, s=seen: s.append(o))
@@ -107,7 +107,7 @@ def test_sampling_is_deterministic_with_a_seeded_generator() -> None:
     assert not torch.allclose(a, c)
 
 
-@pytest.mark.parametrize("bad", [{"image_size": 40}, {"tap_layer": 3}, {"d_model": 31}])
+@pytest.mark.parametrize("bad", [{"image_size": 20}, {"patch": 4}, {"stem_channels": (8, 8, 16)}, {"tap_layer": 3}, {"d_model": 31}])
 def test_config_rejects_bad_shapes(bad: dict[str, int]) -> None:
     with pytest.raises(ValueError):
-        VLAConfig(**{**TINY.to_json(), "stem_channels": (8, 8, 16), **bad})
+        VLAConfig(**{**TINY.to_json(), "stem_channels": (8, 16), **bad})
