@@ -21,8 +21,9 @@ from vlaconf.configs.loader import ConfigError
 from vlaconf.drivers.base import DriverError
 from vlaconf.drivers.description import RobotDescription, load_robot
 from vlaconf.policies.base import Policy
+from vlaconf.policies.experts import build_expert
 from vlaconf.policies.vla_checkpoint import VLACheckpointError
-from vlaconf.runtime.assist import AssistHook
+from vlaconf.runtime.assist import AssistHook, ConfidenceSource
 from vlaconf.runtime.config import LoopConfig, load_loop_config
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec
 from vlaconf.runtime.loop import ControlLoop
@@ -92,6 +93,11 @@ def parser() -> argparse.ArgumentParser:
                    help="with --assist and a policy without features (the scripted expert): "
                         "inject low confidence in step windows, e.g. '40-60,120-130'; recorded "
                         "as source 'schedule', never as an estimate")
+    p.add_argument("--expert-trigger", type=float, default=None, metavar="RAD",
+                   help="with --assist in sim: hand over when the policy's chunk deviates from "
+                        "the scripted expert's by more than RAD on a joint (or disagrees on the "
+                        "gripper); privileged, for DAgger rollouts (docs/policy.md), recorded as "
+                        "source 'expert-agreement', never as an estimate")
     p.add_argument("--record", type=Path, default=None, metavar="DIR",
                    help="record every episode to DIR (LeRobotDataset v3 layout, docs/dataset.md)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE",
@@ -164,7 +170,13 @@ def _assist(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDes
         return None
     from vlaconf.runtime.assist import ScheduledConfidence
 
-    source = ScheduledConfidence.parse(args.trigger_script)
+    source: ConfidenceSource
+    if args.expert_trigger is not None:
+        from vlaconf.runtime.dagger import ExpertAgreement
+
+        source = ExpertAgreement(args.expert_trigger)
+    else:
+        source = ScheduledConfidence.parse(args.trigger_script)
     if args.leader == "gello":
         from vlaconf.teleop.gello import GelloBus, GelloCalibration, GelloLeader
 
@@ -181,6 +193,15 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
     task = load_task(args.task, args.suite)
     loop_cfg = load_loop_config(args.loop_config)
     stack, policy = _build(args, robot, task, loop_cfg)
+    if args.expert_trigger is not None:
+        if not isinstance(stack, SimStack):
+            stack.close()
+            raise ConfigError("--expert-trigger", args.expert_trigger,
+                              "the expert judge reads simulator state: needs --robot sim")
+        from vlaconf.runtime.dagger import JudgedPolicy
+
+        policy = JudgedPolicy(policy, build_expert(stack.world, robot.build_pinocchio(),
+                                                   robot.tcp_frame))
     assist = _assist(args, stack, robot)
     hooks = build_hooks(robot, loop_cfg, args.supervisor_config, assist)
     assist_hook = next((h for h in hooks if isinstance(h, AssistHook)), None)
@@ -223,10 +244,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.episodes < 1:
         print("error: --episodes must be at least 1", file=sys.stderr)
         return 2
-    if args.assist and args.trigger_script is None:
-        print("error: --assist needs a confidence source: the scripted policy has no features "
-              "for the estimator, so give --trigger-script (the built-in VLA's estimator "
-              "wiring is not in this CLI yet)", file=sys.stderr)
+    if args.assist and (args.trigger_script is None) == (args.expert_trigger is None):
+        print("error: --assist needs exactly one confidence source: --trigger-script WINDOWS "
+              "(scheduled low readings) or --expert-trigger RAD (sim: disagreement with the "
+              "scripted expert); the estimator's wiring is not in this CLI yet", file=sys.stderr)
+        return 2
+    if args.expert_trigger is not None and not args.assist:
+        print("error: --expert-trigger needs --assist", file=sys.stderr)
         return 2
     if args.assist and args.leader == "gello" and (args.leader_port is None
                                                    or args.gello_calibration is None):
