@@ -4,8 +4,9 @@ The loop sees the same `Arm`/`Gripper`/`Camera`/`Clock`/`Environment` as in sim:
 - arm and hand: `FrankaArm`/`FrankaGripper` over libfranka's protocol (a real FR3,
   or franky-sim behind `python -m vlaconf.sim.hil_server`); a loopback `robot_ip`
   means a simulator, so libfranka's real-time kernel check is relaxed only there;
-- camera: frames over zenoh (`vlaconf/<robot>/sim/camera/<name>` from the HIL
-  server). The L515 driver (drivers/l515.py) is the on-robot alternative;
+- camera (`camera_source`): `"zenoh"` (the HIL default) takes frames over zenoh
+  (`vlaconf/<robot>/sim/camera/<name>` from the HIL server); `"l515"` opens the
+  RealSense L515 on this host (`drivers/l515.py`, config `L515Config`) as the scene camera;
 - environment: with a HIL server (`hil=True`), reset and success come from the
   server's own task over zenoh (`HilEnvironment`); on hardware nobody judges
   success in-process, so episodes are unlabelled (`UnlabelledEnvironment`).
@@ -18,7 +19,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import zenoh
@@ -35,7 +36,12 @@ from vlaconf.sim.hil_protocol import SCENE_CAMERA, STATUS_VERSION, sim_key, zeno
 from vlaconf.sim.task_config import BaseTaskConfig
 from vlaconf.sim.world import SimWorld
 
+if TYPE_CHECKING:
+    from vlaconf.drivers.l515 import L515Config
+
 log = logging.getLogger(__name__)
+CameraSource = Literal["zenoh", "l515"]
+CAMERA_SOURCES: tuple[CameraSource, ...] = ("zenoh", "l515")
 DEFAULT_ZENOH = "tcp/127.0.0.1:7447"
 STATUS_MAX_AGE_S = 0.5  # older task status than this is no judgement (success() -> None)
 
@@ -137,31 +143,64 @@ class HwStack:
 
 def build_hw_stack(robot: RobotDescription, task: BaseTaskConfig, loop: LoopConfig, *, robot_ip: str,
                    hil: bool, zenoh_connect: list[str] | None = None, robot_key: str | None = None,
-                   camera: bool = True) -> HwStack:
-    """Connect to the robot at `robot_ip` (arm first: the hand is served once the robot is up)."""
+                   camera: bool = True, camera_source: CameraSource = "zenoh",
+                   l515: L515Config | None = None) -> HwStack:
+    """Connect to the robot at `robot_ip` (arm first: the hand is served once the robot is up).
+
+    camera_source: where the scene camera's frames come from (module docstring); `l515`: its
+    config (default `L515Config()`). Cameras are started here: a camera that cannot start
+    (no L515, wrong serial) closes what was opened and raises its `DriverError`.
+    """
+    if camera_source not in CAMERA_SOURCES:
+        raise ValueError(f"camera_source must be one of {CAMERA_SOURCES}, got {camera_source!r}")
     realtime = "ignore" if is_loopback(robot_ip) else "enforce"
     arm = FrankaArm(robot_ip, robot.limits, dynamics_factor=robot.dynamics_factor,
                     command_timeout=loop.watchdog_timeout_s, realtime=realtime)
+    gripper: FrankaGripper | None = None
+    session: zenoh.Session | None = None
+    cameras: list[Camera] = []
+    env: HilEnvironment | UnlabelledEnvironment = UnlabelledEnvironment()
     try:
         gripper = FrankaGripper(robot_ip, max_width=robot.gripper_max_width,
                                 speed=robot.gripper_max_speed, force=min(40.0, robot.gripper_max_force))
         key = robot_key or robot.name
-        session: zenoh.Session | None = None
-        cameras: list[Camera] = []
-        env: HilEnvironment | UnlabelledEnvironment = UnlabelledEnvironment()
-        if hil or camera:
+        if hil or (camera and camera_source == "zenoh"):
             session = zenoh.open(zenoh_config(connect=zenoh_connect or [DEFAULT_ZENOH]))
-        if session is not None and camera and task.cameras.scene.enabled:
-            cameras.append(ZenohCamera(session, sim_key(key, "camera", SCENE_CAMERA), name=SCENE_CAMERA))
+        if camera and task.cameras.scene.enabled:
+            cameras.append(_scene_camera(camera_source, session, key, l515))
         if session is not None and hil:
             env = HilEnvironment(session, key)
+        for cam in cameras:
+            cam.start()
     except BaseException:
+        _close_partial(cameras, env, session, gripper)
         arm.close()
         raise
-    for cam in cameras:
-        cam.start()
     return HwStack(arm=arm, gripper=gripper, cameras=cameras, clock=RealtimeClock(loop.period), env=env,
                    session=session)
+
+
+def _scene_camera(source: CameraSource, session: zenoh.Session | None, key: str,
+                  l515: L515Config | None) -> Camera:
+    if source == "l515":  # imported here: pyrealsense2 is the `realsense` extra
+        from vlaconf.drivers.l515 import L515Camera, L515Config
+
+        return L515Camera(l515 or L515Config(), name=SCENE_CAMERA)
+    assert session is not None
+    return ZenohCamera(session, sim_key(key, "camera", SCENE_CAMERA), name=SCENE_CAMERA)
+
+
+def _close_partial(cameras: list[Camera], env: HilEnvironment | UnlabelledEnvironment,
+                   session: zenoh.Session | None, gripper: FrankaGripper | None) -> None:
+    """Undo a half-built stack (the arm is closed by the caller)."""
+    for cam in cameras:
+        cam.stop()
+    if isinstance(env, HilEnvironment):
+        env.close()
+    if session is not None:
+        session.close()  # type: ignore[no-untyped-call]
+    if gripper is not None:
+        gripper.close()
 
 
 def build_hw_policy(name: str, robot: RobotDescription, task: BaseTaskConfig) -> Policy:
