@@ -1,19 +1,32 @@
 """Per-step cost of the safety filter on one target, including its swept path.
 
     python bench/supervisor.py --robot fr3 --steps 3000
+    python bench/supervisor.py --baseline 44c3eb8   # also the supervisor as of that commit
 
 Also plans Ruckig transitions from moving states (`transition_plan_*`).
 
 Streams a smooth target trajectory around the home pose (every check passes: the
 common case, all rules and all `swept_points` configurations evaluated) through
 `SafetyFilter.check` and prints the wall-clock percentiles [µs] of one check.
-One thread; run on a quiet machine, the p99 reflects other load.
+Pinned to one core, one thread; run on a quiet machine, the p99 reflects other load.
+
+With --baseline REV, `supervisor/collision.py`, `safety.py` and `transitions.py` are also
+loaded as they were at git revision REV and timed on the same inputs, in blocks
+interleaved with the current code, and baseline_* figures and current / baseline ratios
+are printed.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
+import sys
 import time
+import types
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -22,51 +35,113 @@ from vlaconf.supervisor.config import load_supervisor_config
 from vlaconf.supervisor.safety import SafetyFilter
 from vlaconf.supervisor.transitions import TransitionPlanner
 
+ROOT = Path(__file__).resolve().parents[1]
+BLOCK = 250  # calls per interleaved block with --baseline
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--robot", default="fr3")
-    ap.add_argument("--steps", type=int, default=3000)
-    ap.add_argument("--hz", type=float, default=15.0)
-    args = ap.parse_args()
-    robot = load_robot(args.robot)
-    cfg = load_supervisor_config().safety
-    filt = SafetyFilter(robot, cfg, period_s=1 / args.hz)
-    t = np.arange(args.steps) / args.hz
+
+def load_revision(rev: str, modules: list[tuple[str, str]]) -> dict[str, types.ModuleType]:
+    """Modules (name, path in the repository) as they were at git revision `rev`, loaded in
+    order, each seeing the earlier ones under their real names; sys.modules is restored."""
+    saved = {name: sys.modules.get(name) for name, _ in modules}
+    out: dict[str, types.ModuleType] = {}
+    try:
+        for name, path in modules:
+            src = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=ROOT, check=True,
+                                 capture_output=True, text=True).stdout
+            mod = types.ModuleType(name)
+            mod.__package__ = name.rpartition(".")[0]
+            mod.__file__ = f"{rev}:{path}"
+            sys.modules[name] = mod
+            exec(compile(src, mod.__file__, "exec"), mod.__dict__)
+            out[name] = mod
+    finally:
+        for name, old in saved.items():
+            if old is None:
+                sys.modules.pop(name, None)
+            else:
+                sys.modules[name] = old
+    return out
+
+
+def interleaved(calls: list[Callable[[int], object]], n: int) -> list[np.ndarray]:
+    """Seconds per call of each `call(k)` for k < n, in blocks of BLOCK calls taking turns."""
+    times = [np.empty(n) for _ in calls]
+    for start in range(0, n, BLOCK):
+        for call, t in zip(calls, times, strict=True):
+            for k in range(start, min(start + BLOCK, n)):
+                t0 = time.perf_counter()
+                call(k)
+                t[k] = time.perf_counter() - t0
+    return times
+
+
+def report(name: str, times: list[np.ndarray], baseline: str | None) -> None:
+    labels = [name] + ([f"baseline_{baseline}_{name}"] if baseline else [])
+    pct = [np.percentile(t[100:] * 1e6, [50, 99]) for t in times]
+    for label, (p50, p99) in zip(labels, pct, strict=True):
+        print(f"{label}_p50_us={p50:.1f}")
+        print(f"{label}_p99_us={p99:.1f}")
+    if baseline:
+        print(f"{name}_ratio_p50_current_over_baseline={pct[0][0] / pct[1][0]:.3f}")
+        print(f"{name}_ratio_p99_current_over_baseline={pct[0][1] / pct[1][1]:.3f}")
+
+
+def bench_safety(robot: Any, filters: list[Any], steps: int, hz: float) -> list[np.ndarray]:
+    t = np.arange(steps) / hz
     # 0.1 rad sinusoids at 0.3 Hz: well inside every limit, so nothing short-circuits.
     targets = robot.home + 0.1 * np.sin(2 * np.pi * 0.3 * t[:, None] + np.arange(7))
     dq0 = np.zeros(7)
-    times = np.empty(args.steps)
-    actions = set()
-    for k, q in enumerate(targets):
-        t0 = time.perf_counter()
-        res = filt.check(q, 0.5, measured_q=q, measured_dq=dq0, step=k)
-        times[k] = time.perf_counter() - t0
-        actions.add(res.action)
-    p50, p99 = np.percentile(times[100:] * 1e6, [50, 99])
-    print(f"robot={robot.name} pairs={filt.geometry.n_pairs} swept_points={cfg.swept_points} "
-          f"actions={sorted(actions)}")
-    print(f"safety_check_p50_us={p50:.1f}")
-    print(f"safety_check_p99_us={p99:.1f}")
-    bench_transitions(robot, args.steps)
+    actions: set[str] = set()
+
+    def call(f: Any) -> Callable[[int], object]:
+        def one(k: int) -> None:
+            actions.add(f.check(targets[k], 0.5, measured_q=targets[k], measured_dq=dq0, step=k).action)
+        return one
+
+    times = interleaved([call(f) for f in filters], steps)
+    print(f"robot={robot.name} pairs={filters[0].geometry.n_pairs} "
+          f"swept_points={filters[0].config.swept_points} actions={sorted(actions)}")
+    return times
 
 
-def bench_transitions(robot, n: int) -> None:
+def bench_transitions(robot: Any, planners: list[Any], n: int) -> list[np.ndarray]:
     """Plan a policy -> teleop transition from a moving state to a target within 0.8 rad."""
-    planner = TransitionPlanner(robot.limits, load_supervisor_config().transitions.dynamics_factor)
     rng = np.random.default_rng(0)
-    lim = planner.limits
-    times = np.empty(n)
-    for k in range(n):
-        q = robot.home + rng.uniform(-0.3, 0.3, 7)
-        dq = rng.uniform(-0.5, 0.5, 7) * lim.dq_max
-        target = np.clip(q + rng.uniform(-0.8, 0.8, 7), lim.q_min, lim.q_max)
-        t0 = time.perf_counter()
-        planner.to_target(q, dq, target, kind="policy_to_teleop")
-        times[k] = time.perf_counter() - t0
-    p50, p99 = np.percentile(times[100:] * 1e6, [50, 99])
-    print(f"transition_plan_p50_us={p50:.1f}")
-    print(f"transition_plan_p99_us={p99:.1f}")
+    lim = planners[0].limits
+    q = robot.home + rng.uniform(-0.3, 0.3, (n, 7))
+    dq = rng.uniform(-0.5, 0.5, (n, 7)) * lim.dq_max
+    target = np.clip(q + rng.uniform(-0.8, 0.8, (n, 7)), lim.q_min, lim.q_max)
+
+    def call(p: Any) -> Callable[[int], object]:
+        return lambda k: p.to_target(q[k], dq[k], target[k], kind="policy_to_teleop")
+
+    return interleaved([call(p) for p in planners], n)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--robot", default="fr3")
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--hz", type=float, default=15.0)
+    ap.add_argument("--baseline", metavar="REV", help="also time the supervisor as of git revision REV")
+    args = ap.parse_args()
+    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[-1]})
+    robot = load_robot(args.robot)
+    sup = load_supervisor_config()
+    filters: list[Any] = [SafetyFilter(robot, sup.safety, period_s=1 / args.hz)]
+    planners: list[Any] = [TransitionPlanner(robot.limits, sup.transitions.dynamics_factor)]
+    if args.baseline:
+        old = load_revision(args.baseline, [
+            ("vlaconf.supervisor.collision", "supervisor/collision.py"),
+            ("vlaconf.supervisor.safety", "supervisor/safety.py"),
+            ("vlaconf.supervisor.transitions", "supervisor/transitions.py"),
+        ])
+        filters.append(old["vlaconf.supervisor.safety"].SafetyFilter(robot, sup.safety, period_s=1 / args.hz))
+        planners.append(old["vlaconf.supervisor.transitions"].TransitionPlanner(
+            robot.limits, sup.transitions.dynamics_factor))
+    print(f"load_average_1min={os.getloadavg()[0]:.2f} cores={os.cpu_count()}")
+    report("safety_check", bench_safety(robot, filters, args.steps, args.hz), args.baseline)
+    report("transition_plan", bench_transitions(robot, planners, args.steps), args.baseline)
 
 
 if __name__ == "__main__":

@@ -189,10 +189,9 @@ class SafetyFilter:
     def _geometric(self, ref_q: FloatArray, target: FloatArray) -> list[Violation]:
         """Self-collision, workspace and table along the swept path, manipulability at the target."""
         geo = self.geometry
-        for frac in self._fractions:
-            hit = geo.first_contact(ref_q + frac * (target - ref_q))
-            if hit is not None:
-                return [self._viol(hit[0], f"{hit[1]} / {hit[2]} at {frac:.0%} of the step")]
+        hit = geo.first_contact_on_path(ref_q, target, self._fractions)
+        if hit is not None:
+            return [self._viol(hit[0], f"{hit[1]} / {hit[2]} at {hit[3]:.0%} of the step")]
         w = geo.manipulability(target)
         if w < self.config.manipulability_min:
             return [self._viol("manipulability", f"{w:.4f} < {self.config.manipulability_min}")]

@@ -52,3 +52,63 @@ def test_narrow_phase_does_not_depend_on_the_previous_query(fr3, geometry):
         again = [pin.computeCollision(g.gmodel, g.gdata, k) for k in range(g.n_pairs)]
         assert first == again
 
+
+
+def _random_paths(robot, rng: np.random.Generator, n: int, step: float):
+    for _ in range(n):
+        q0 = rng.uniform(robot.limits.q_min, robot.limits.q_max)
+        yield q0, q0 + rng.uniform(-step, step, 7)
+
+
+@pytest.mark.parametrize("name", ["fr3", "panda"])
+def test_batched_kinematics_match_pinocchio(name):
+    robot = load_robot(name)
+    g = SafetyFilter(robot, load_supervisor_config().safety, period_s=1 / 15).geometry
+    assert g.bounds is not None
+    qs = np.random.default_rng(1).uniform(robot.limits.q_min, robot.limits.q_max, (6, 7))
+    placements = g.bounds.kinematics(qs)
+    for q, out in zip(qs, placements, strict=True):
+        pin.forwardKinematics(g.model, g.data, q)
+        for i in range(g.model.njoints):
+            np.testing.assert_allclose(out[i], g.data.oMi[i].homogeneous, atol=1e-12)
+
+
+def test_broad_phase_keeps_every_pair_coal_finds_in_contact(fr3, geometry):
+    g, rng = geometry, np.random.default_rng(2)
+    assert g.bounds is not None
+    kept = touching = 0
+    for _ in range(400):
+        q = rng.uniform(fr3.limits.q_min, fr3.limits.q_max)
+        pin.computeCollisions(g.model, g.data, g.gmodel, g.gdata, q, False)
+        hits = {k for k, r in enumerate(g.gdata.collisionResults) if r.isCollision()}
+        near = set(g.bounds.near_pairs(q[None]))
+        assert hits <= near
+        touching, kept = touching + len(hits), kept + len(near)
+    assert touching > 100  # the sample does reach contacts
+    assert kept < 0.5 * 400 * g.n_pairs  # and most pairs are skipped
+
+
+@pytest.mark.parametrize("step", [0.05, 0.6])
+def test_path_check_reports_what_checking_every_pair_reports(fr3, geometry, step):
+    g, rng = geometry, np.random.default_rng(3)
+    fractions = np.arange(1, 6) / 5
+    hits = 0
+    for q0, q1 in _random_paths(fr3, rng, 1500, step):
+        slow = None
+        for f in fractions:
+            hit = g.first_contact(q0 + f * (q1 - q0))
+            if hit is not None:
+                slow = (*hit, float(f))
+                break
+        assert g.first_contact_on_path(q0, q1, fractions) == slow
+        hits += slow is not None
+    assert 300 < hits < 1400  # both outcomes are exercised
+
+
+def test_path_check_without_batched_bounds_checks_each_configuration(fr3):
+    g = SafetyFilter(fr3, load_supervisor_config().safety, period_s=1 / 15).geometry
+    g.bounds = None  # what a robot with a non-revolute joint gets
+    rng, fractions = np.random.default_rng(4), np.arange(1, 6) / 5
+    fast = SafetyFilter(fr3, load_supervisor_config().safety, period_s=1 / 15).geometry
+    for q0, q1 in _random_paths(fr3, rng, 300, 0.6):
+        assert g.first_contact_on_path(q0, q1, fractions) == fast.first_contact_on_path(q0, q1, fractions)
