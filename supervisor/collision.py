@@ -244,7 +244,8 @@ def _shape_points(shape: Any) -> FloatArray:
     if isinstance(shape, coal.Box):
         return _corners(np.asarray(shape.halfSide, dtype=np.float64))
     shape.computeLocalAABB()
-    lo, hi = np.asarray(shape.aabb_local.min_), np.asarray(shape.aabb_local.max_)
+    lo = np.asarray(shape.aabb_local.min_, dtype=np.float64)
+    hi = np.asarray(shape.aabb_local.max_, dtype=np.float64)
     return (lo + hi) / 2 + _corners((hi - lo) / 2)
 
 
@@ -311,7 +312,14 @@ class PathBounds:
 
     def _pairs(self, gmodel: Any) -> None:
         objs = gmodel.geometryObjects
-        solid_k, ia, ib, plane_k, pg, normals, offsets, other = [], [], [], [], [], [], [], []
+        solid_k: list[int] = []
+        ia: list[int] = []
+        ib: list[int] = []
+        plane_k: list[int] = []
+        pg: list[int] = []
+        other: list[int] = []
+        normals: list[FloatArray] = []
+        offsets: list[float] = []
         planes: dict[int, int] = {}
         for k, pair in enumerate(gmodel.collisionPairs):
             a, b = int(pair.first), int(pair.second)
