@@ -7,12 +7,19 @@ Three kinds, all within the robot's limits scaled by `TransitionConfig.dynamics_
   (the arm brakes as fast as the limits allow and stays where it stopped).
 
 Ruckig's community version does not enforce position limits, so every plan's
-position extrema are checked: a state moving so fast towards a limit that it cannot
+position range is checked: a state moving so fast towards a limit that it cannot
 stop before it raises `TransitionError` (then only the robot's own reflexes remain;
 the filter's velocity and acceleration rules exist to never get there). A move to a
 target behind the direction of motion brakes at the full limits first, so its
 overshoot equals a pure brake's (sampled over 3,000 random states: no case where the
 direct plan left the limits and a brake did not).
+
+The range is exact, not sampled: `position_range` reads the plan's constant-jerk
+segments (brake pre-phase, the seven profile phases, the hold after a joint's own
+profile ends) and takes each segment's end points and its interior zero-velocity
+points. Ruckig's own `position_extrema` cannot be used: it skips the extremum of a
+constant-acceleration segment (measured: 2.5 mm short for a joint braking from its
+velocity limit) and, under the velocity interface, reports an unset target position.
 
 Units: rad, rad/s, rad/s^2, rad/s^3, s. The measured acceleration is taken as zero
 unless given (`Arm.state()` reports q and dq only).
@@ -20,7 +27,9 @@ unless given (`Arm.state()` reports q and dq only).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from ruckig import ControlInterface, InputParameter, Result, Ruckig, Trajectory
@@ -29,7 +38,6 @@ from vlaconf.drivers.description import JointLimits
 from vlaconf.supervisor.collision import FloatArray
 
 _POS_TOL = 1e-9  # [rad] position extrema may touch a limit within round-off
-_GRID = 0.01  # [s] sampling step of the brake-phase position check
 
 
 class TransitionError(RuntimeError):
@@ -99,38 +107,16 @@ class TransitionPlanner:
             raise TransitionError(f"Ruckig refused the transition: {res}")
         return traj
 
-    def _inside(self, traj: Trajectory, dq: FloatArray, ddq: FloatArray, *,
-                velocity_interface: bool = False) -> bool:
-        """Whether the trajectory's positions stay inside the limits.
-
-        Ruckig's `position_extrema` leave out its initial brake phase (measured: a joint
-        starting at its velocity limit overshoots the reported maximum by 0.017 rad), so
-        the start, where that phase lives, is also sampled every `_GRID` s: at an interior
-        extremum the velocity is zero, so sampling misses at most a_max * _GRID^2 / 8.
-        """
-        lim = self.limits
-        slack = lim.ddq_max * _GRID**2 / 8 + _POS_TOL
-        # Longest brake phase: shed the velocity and the acceleration, ramp the acceleration twice.
-        t_brake = float(np.max(np.abs(dq) / lim.ddq_max + (np.abs(ddq) + 2 * lim.ddq_max) / lim.jerk_max))
-        if not velocity_interface:  # its extrema are wrong too (a joint at rest reported at 0 rad)
-            ext = traj.position_extrema
-            lo = np.array([b.min for b in ext])
-            hi = np.array([b.max for b in ext])
-            if np.any(lo < lim.q_min - _POS_TOL) or np.any(hi > lim.q_max + _POS_TOL):
-                return False
-        else:
-            t_brake = float(traj.duration)  # a safe stop is all brake: sample it whole
-        for t in np.arange(0.0, min(t_brake, float(traj.duration)) + _GRID, _GRID):
-            pos = np.asarray(traj.at_time(min(float(t), float(traj.duration)))[0])
-            if np.any(pos < lim.q_min + slack) or np.any(pos > lim.q_max - slack):
-                return False
-        return True
+    def _inside(self, traj: Trajectory) -> bool:
+        """Whether the trajectory's positions stay inside the limits (within round-off)."""
+        lo, hi = position_range(traj)
+        return not (np.any(lo < self.limits.q_min - _POS_TOL) or np.any(hi > self.limits.q_max + _POS_TOL))
 
     def safe_stop(self, q: FloatArray, dq: FloatArray, ddq: FloatArray | None = None) -> TransitionPlan:
         """Brake to rest through the velocity interface."""
         acc = np.zeros(7) if ddq is None else ddq
         traj = self._calculate(np.asarray(q, float), np.asarray(dq, float), acc, target=None)
-        if not self._inside(traj, np.asarray(dq, float), acc, velocity_interface=True):
+        if not self._inside(traj):
             raise TransitionError("the arm cannot stop inside its position limits from this state")
         return TransitionPlan("safe_stop", [_Segment(0.0, traj)])
 
@@ -143,6 +129,65 @@ class TransitionPlanner:
         q0, dq0 = np.asarray(q, float), np.asarray(dq, float)
         acc = np.zeros(7) if ddq is None else np.asarray(ddq, float)
         traj = self._calculate(q0, dq0, acc, target=tgt)
-        if not self._inside(traj, dq0, acc):
+        if not self._inside(traj):
             raise TransitionError(f"{kind}: the arm cannot stay inside its position limits from this state")
         return TransitionPlan(kind, [_Segment(0.0, traj)])
+
+
+def position_range(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
+    """Exact (min, max) per joint [rad] of the positions `traj.at_time` gives on [0, duration].
+
+    Ruckig integrates each joint through constant-jerk segments (t, p, v, a, j): at most two
+    brake segments, seven profile segments, then constant acceleration up to the plan's
+    duration. Positions are continuous, so the extremes are the first start, every
+    segment's end and the roots of v + a s + j s^2 / 2 inside a segment. Plain floats:
+    about 35 short segments make numpy's per-call overhead cost twice as much.
+    """
+    if len(traj.profiles) != 1:  # plans here have no intermediate waypoints
+        raise TransitionError(f"expected a one-section trajectory, got {len(traj.profiles)} sections")
+    duration = float(traj.duration)
+    lows, highs = [], []
+    for prof in traj.profiles[0]:
+        lo, hi = _joint_range(_segments(prof, duration))
+        lows.append(lo)
+        highs.append(hi)
+    return np.array(lows), np.array(highs)
+
+
+def _segments(prof: Any, duration: float) -> list[tuple[float, float, float, float, float]]:
+    """(duration, p, v, a, jerk) of each segment of one joint's profile, in time order."""
+    brake, segs = prof.brake, []
+    t_brake = float(brake.duration)
+    if t_brake > 0:
+        bt, bp, bv, ba, bj = brake.t, brake.p, brake.v, brake.a, brake.j
+        segs.append((bt[0], bp[0], bv[0], ba[0], bj[0]))
+        if bt[1] > 0:  # else its slot is unset
+            segs.append((bt[1], bp[1], bv[1], ba[1], bj[1]))
+    t, p, v, a = prof.t, prof.p, prof.v, prof.a
+    segs.extend(zip(t, p, v, a, prof.j, strict=False))
+    segs.append((duration - t_brake - sum(t), p[7], v[7], a[7], 0.0))  # held after the profile
+    return segs
+
+
+def _joint_range(segs: list[tuple[float, float, float, float, float]]) -> tuple[float, float]:
+    lo = hi = segs[0][1]
+    for t, p, v, a, j in segs:
+        if t <= 0:
+            continue
+        x = p + t * (v + t * (a / 2 + t * j / 6))  # the segment's end
+        lo, hi = (x, hi) if x < lo else (lo, x) if x > hi else (lo, hi)
+        if j != 0:
+            disc = a * a - 2 * j * v
+            if disc < 0:
+                continue
+            root = math.sqrt(disc)
+            roots: tuple[float, ...] = ((-a - root) / j, (-a + root) / j)
+        elif a != 0:
+            roots = (-v / a,)
+        else:
+            continue
+        for r in roots:
+            if 0 < r < t:
+                x = p + r * (v + r * (a / 2 + r * j / 6))
+                lo, hi = (x, hi) if x < lo else (lo, x) if x > hi else (lo, hi)
+    return lo, hi

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vlaconf.drivers.description import load_robot
-from vlaconf.supervisor.transitions import TransitionError, TransitionPlanner
+from vlaconf.supervisor.transitions import TransitionError, TransitionPlanner, position_range
 
 FACTOR = 0.3
 RATE = 1000.0
@@ -84,3 +84,55 @@ def test_states_that_cannot_stop_inside_the_limits_are_refused(planner):
         planner.to_target(q, np.zeros(7), lim.q_max + 0.1, kind="policy_to_teleop")
     with pytest.raises(TransitionError, match="not finite"):
         planner.to_target(q, np.zeros(7), np.full(7, np.nan), kind="policy_to_teleop")
+
+
+def _sampled_range(plan, dt: float):
+    ts = np.append(np.arange(0.0, plan.duration, dt), plan.duration)
+    q = np.array([plan.at(float(t))[0] for t in ts])
+    return q.min(axis=0), q.max(axis=0)
+
+
+def test_position_range_is_exact_where_ruckigs_extrema_are_not(planner):
+    lim = planner.limits
+    q = (lim.q_min + lim.q_max) / 2
+    dq = lim.dq_max.copy()  # braking from the velocity limit: a constant-deceleration phase
+    for plan in (planner.safe_stop(q, dq), planner.to_target(q, dq, q, kind="teleop_to_policy")):
+        traj = plan._segments[0].traj
+        lo, hi = position_range(traj)
+        s_lo, s_hi = _sampled_range(plan, 1e-4)
+        slack = lim.ddq_max * 1e-8 / 8 + 1e-12  # sampling misses at most a * dt^2 / 8
+        assert np.all(lo <= s_lo + 1e-12) and np.all(s_lo - lo <= slack)
+        assert np.all(hi >= s_hi - 1e-12) and np.all(hi - s_hi <= slack)
+    back = planner.to_target(q, dq, q, kind="teleop_to_policy")._segments[0].traj
+    ruckig_hi = np.array([b.max for b in back.position_extrema])
+    assert np.max(position_range(back)[1] - ruckig_hi) > 1e-3  # what the sampled brake phase covered
+
+
+def test_position_range_matches_sampling_over_random_plans(planner):
+    rng = np.random.default_rng(5)
+    for i in range(40):
+        q, dq, ddq = _random_state(rng, planner)
+        target = np.clip(q + rng.uniform(-0.8, 0.8, 7), planner.limits.q_min, planner.limits.q_max)
+        plan = planner.safe_stop(q, dq, ddq) if i % 2 else planner.to_target(q, dq, target, kind="x", ddq=ddq)
+        lo, hi = position_range(plan._segments[0].traj)
+        s_lo, s_hi = _sampled_range(plan, 2e-4)
+        slack = planner.limits.ddq_max * 4e-8 / 8 + 1e-12
+        assert np.all(lo <= s_lo + 1e-12) and np.all(s_lo - lo <= slack)
+        assert np.all(hi >= s_hi - 1e-12) and np.all(hi - s_hi <= slack)
+
+
+def test_refusal_boundary_is_the_limit_itself(planner):
+    lim = planner.limits
+    dq = np.zeros(7)
+    dq[0] = 0.8 * lim.dq_max[0]
+    mid = (lim.q_min + lim.q_max) / 2
+    _, hi = position_range(planner.safe_stop(mid, dq)._segments[0].traj)
+    overshoot = hi[0] - mid[0]  # a brake does not depend on where it starts
+    for margin, ok in ((1e-6, True), (-1e-6, False)):
+        q = mid.copy()
+        q[0] = lim.q_max[0] - overshoot - margin
+        if ok:
+            planner.safe_stop(q, dq)
+        else:
+            with pytest.raises(TransitionError, match="position limits"):
+                planner.safe_stop(q, dq)
