@@ -52,6 +52,11 @@ class Observation:
         return np.concatenate([self.q, [self.gripper_width]]).astype(np.float32)
 
 
+class RemotePolicyError(RuntimeError):
+    """A remote policy gave no usable action chunk (disconnect, timeout, malformed reply);
+    nothing from this request may be executed. The loop holds and alerts rather than abort."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class PolicyOutput:
     """actions: (H, 8); features: the frozen backbone's states (empty without a backbone)."""

@@ -24,12 +24,10 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from vlaconf.policies.base import RemotePolicyError
+
 _ND, _NG = b"__ndarray__", b"__npgeneric__"
 _REFUSED_KINDS = ("V", "O", "c")
-
-
-class RemotePolicyError(RuntimeError):
-    """A remote policy gave no usable action chunk; nothing from this request may be executed."""
 
 
 class PolicyConnectionError(RemotePolicyError):

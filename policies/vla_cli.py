@@ -30,6 +30,8 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("train", help="train the built-in VLA on recorded demos")
     t.add_argument("--demos", type=Path, nargs="+", required=True, help="dataset directories")
+    t.add_argument("--corrections", type=Path, nargs="*", default=[],
+                   help="assisted-rollout datasets (DAgger): only their intervention runs are used")
     t.add_argument("--out", type=Path, required=True, help="checkpoint path (.safetensors)")
     t.add_argument("--minutes", type=float, default=20.0, help="wall-clock budget [min]")
     t.add_argument("--max-steps", type=int, default=None, help="stop after N optimiser steps")
@@ -79,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
                           lr=args.lr, bf16=not args.no_bf16, seed=args.seed,
                           max_episodes=args.max_episodes, model=model)
         command = shlex.join(["vlaconf-policy", *(sys.argv[1:] if argv is None else argv)])
-        res = train(list(args.demos), args.out, cfg, resume=args.resume, command=command)
+        res = train(list(args.demos), args.out, cfg, resume=args.resume, command=command,
+                    corrections=list(args.corrections))
     except (VLACheckpointError, DemoFormatError, ValueError) as exc:
         print(f"vlaconf-policy: error: {exc}", file=sys.stderr)
         return 2

@@ -74,8 +74,10 @@ def _lr(step: int, cfg: TrainConfig, frac: float) -> float:
 
 
 def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = False,
-          command: str = "") -> TrainResult:
-    """Train on every usable episode under `demo_dirs`; write `out` (and its train state)."""
+          command: str = "", corrections: list[Path] | None = None) -> TrainResult:
+    """Train on every usable episode under `demo_dirs` and the intervention runs of the
+    assisted rollouts under `corrections` (DAgger); write `out` (and its train state)."""
+    fixes = tuple(corrections or ())
     torch.manual_seed(cfg.seed)
     if resume and out.is_file():
         loaded = ck.load(out)
@@ -85,7 +87,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
         model = None
         provenance = {}
     demos = load_demos(demo_dirs, (model.cfg if model else cfg.model).image_size,
-                       camera=cfg.camera, max_episodes=cfg.max_episodes)
+                       camera=cfg.camera, max_episodes=cfg.max_episodes, corrections=fixes)
     if model is None:
         vocab = Vocab.from_texts([*Vocab.from_tasks().words[2:], *demos.instructions])
         mcfg = cfg.model if len(vocab) <= cfg.model.vocab_size else replace(
@@ -104,7 +106,8 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
     gen = torch.Generator().manual_seed(cfg.seed + step0)
     history = [*provenance.get("history", []), {"command": command, "from_step": step0}]
     provenance.update({"command": command, "history": history, "seed": cfg.seed,
-                       "demos": [str(d) for d in demo_dirs], "episodes": len(demos.tasks),
+                       "demos": [str(d) for d in demo_dirs],
+                       "corrections": [str(d) for d in fixes], "episodes": len(demos.tasks),
                        "steps_in_demos": len(demos), "tasks": sorted(set(demos.tasks)),
                        "batch": cfg.batch, "lr": cfg.lr, "bf16": cfg.bf16})
 

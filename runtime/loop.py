@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vlaconf.drivers.base import Arm, Camera, Gripper, InvalidCommandError, StaleFrameError
-from vlaconf.policies.base import Observation, Policy, PolicyOutput
+from vlaconf.policies.base import Observation, Policy, PolicyOutput, RemotePolicyError
 from vlaconf.runtime.chunks import ChunkSchedule
 from vlaconf.runtime.clock import Clock
 from vlaconf.runtime.config import LoopConfig
@@ -240,7 +240,7 @@ class ControlLoop:
             must_wait = first or (not self.clock.realtime and step >= due_step)
             if must_wait and not pending.future.done():
                 w0 = time.perf_counter()
-                await asyncio.wrap_future(pending.future)
+                await asyncio.wait([asyncio.wrap_future(pending.future)])  # a failure: _install
                 waited = time.perf_counter() - w0
             if pending.future.done() and (self.clock.realtime or step >= due_step or first):
                 self._install(sched, pending, step, stats)
@@ -258,6 +258,20 @@ class ControlLoop:
         """Take the finished inference's chunk (aligned to `step`) and hand its features to hooks."""
         try:
             output, latency = pending.future.result()
+        except RemotePolicyError as exc:
+            # A remote policy's disconnect, timeout or malformed reply: nothing of it is
+            # executed. Mid-episode the queued rows run out and the arm holds (starved, and
+            # the starvation abort applies) while the next cycles ask again; hooks hear of it
+            # (an alert). Without a first chunk there is nothing to hold on to: abort.
+            stats.policy_errors += 1
+            log.warning("remote policy error at step %d: %s: %s", step, type(exc).__name__, exc)
+            for hook in self.hooks:
+                notify = getattr(hook, "on_policy_error", None)
+                if notify is not None:
+                    notify(exc, step)
+            if sched.chunk is None:
+                raise EpisodeAbort(f"policy failed: {type(exc).__name__}: {exc}") from exc
+            return
         except Exception as exc:  # a policy failure ends the episode; the arm holds
             raise EpisodeAbort(f"policy failed: {type(exc).__name__}: {exc}") from exc
         stats.inference_ms.append(latency * 1e3)

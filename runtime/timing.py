@@ -18,6 +18,7 @@ class CycleStats:
     holds: int = 0  # cycles the arm was told to hold
     stale_frames: int = 0
     rejected: int = 0  # commands the driver refused
+    policy_errors: int = 0  # remote policy replies dropped (disconnect, timeout, malformed)
 
     def add(self, other: CycleStats) -> None:
         self.overhead_ms += other.overhead_ms
@@ -27,6 +28,7 @@ class CycleStats:
         self.holds += other.holds
         self.stale_frames += other.stale_frames
         self.rejected += other.rejected
+        self.policy_errors += other.policy_errors
 
     @staticmethod
     def pct(values: list[float], q: float) -> float:

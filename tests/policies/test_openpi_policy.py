@@ -336,8 +336,8 @@ class _Dying:
 @pytest.mark.parametrize("good", [None, 2])
 def test_remote_policy_in_a_lockstep_episode(good: int | None) -> None:
     """The control loop runs the remote built-in VLA in the sim; features reach the hooks.
-    With a server whose policy fails on its third chunk, the episode ends held, and the
-    reason names the typed error."""
+    With a server whose policy fails on its third chunk, that reply is dropped and counted,
+    and the loop goes on with the next one."""
     from vlaconf.drivers.description import load_robot
     from vlaconf.runtime.config import LoopConfig
     from vlaconf.runtime.episode import EpisodeSpec
@@ -372,6 +372,7 @@ def test_remote_policy_in_a_lockstep_episode(good: int | None) -> None:
         assert result.reason == "time_limit" and len(hook.taps) >= 3
         assert all(t.visual is not None and t.visual.shape == (4, 32) for t in hook.taps)
     else:
-        assert result.reason.startswith("aborted: policy failed: PolicyServerError")
-        assert "illegal memory access" in result.reason
-        assert len(hook.taps) == 2  # the failed reply never became a chunk
+        # The server's error reply is dropped (nothing of it runs), the client reconnects to
+        # a fresh server-side policy on the next request, and the episode goes on.
+        assert result.stats.policy_errors >= 1 and result.reason == "time_limit"
+        assert len(hook.taps) >= 2

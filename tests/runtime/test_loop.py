@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from vlaconf.drivers.description import RobotDescription, load_robot
-from vlaconf.policies.base import Observation, Policy, PolicyMetadata, PolicyOutput
+from vlaconf.policies.base import Observation, Policy, PolicyMetadata, PolicyOutput, RemotePolicyError
 from vlaconf.runtime.config import LoopConfig
-from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
+from vlaconf.runtime.episode import Command, EpisodeResult, EpisodeSpec, StepRecord
 from vlaconf.runtime.loop import ControlLoop
 from vlaconf.runtime.sim_stack import SimStack, build_policy, build_sim_stack
 from vlaconf.sim.task_config import TaskConfig, load_task
@@ -58,9 +58,11 @@ class Wrapped:
     """Wraps a real policy and changes one thing about its output (named per test)."""
 
     def __init__(self, inner: Policy, *, rows: int | None = None, nan_at_call: int | None = None,
-                 fail_at_call: int | None = None, uses_images: bool | None = None):
+                 fail_at_call: int | None = None, uses_images: bool | None = None,
+                 remote_fail_at: set[int] | None = None):
         self.inner, self.rows, self.nan_at, self.fail_at = inner, rows, nan_at_call, fail_at_call
         self.uses_images = uses_images
+        self.remote_fail_at = remote_fail_at or set()
         self.calls = 0
 
     @property
@@ -76,6 +78,8 @@ class Wrapped:
         self.calls += 1
         if self.fail_at == self.calls:
             raise RuntimeError("policy server went away")
+        if self.calls in self.remote_fail_at:
+            raise RemotePolicyError("reply timed out")
         out = self.inner.infer(obs)
         actions = out.actions[: self.rows] if self.rows else out.actions.copy()
         if self.nan_at == self.calls:
@@ -173,6 +177,54 @@ def test_policy_failure_aborts_with_arm_at_rest(stack: SimStack, robot: RobotDes
     result = run(stack, policy, spec(robot, task, 6))
     assert result.reason.startswith("aborted: policy failed: RuntimeError")
     assert result.success is None
+    assert at_rest(stack)
+
+
+class Errors:
+    """A hook that hears of dropped remote replies (the alert path)."""
+
+    def __init__(self) -> None:
+        self.seen: list[tuple[str, int]] = []
+
+    def on_episode_start(self, spec: EpisodeSpec) -> None: ...
+
+    def on_chunk(self, output: PolicyOutput, obs: Observation) -> None: ...
+
+    def on_step(self, obs: Observation, proposed: Command) -> Command:
+        return proposed
+
+    def on_episode_end(self, result: EpisodeResult) -> None: ...
+
+    def on_policy_error(self, exc: Exception, step: int) -> None:
+        self.seen.append((type(exc).__name__, step))
+
+
+def test_remote_policy_errors_drop_the_reply_and_hold(stack: SimStack, robot: RobotDescription,
+                                                       task: TaskConfig) -> None:
+    """A bad remote reply mid-episode is dropped (hooks hear of it), the queued rows run out,
+    the arm holds while the loop asks again, and the episode goes on."""
+    policy = Wrapped(build_policy("scripted", stack, robot), remote_fail_at=set(range(3, 11)))
+    errors, sink = Errors(), Collect()
+    cfg = LoopConfig(abort_after_s=5.0)
+    loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
+                       clock=stack.clock, env=stack.env, config=cfg, sinks=[sink], hooks=[errors])
+    try:
+        result = asyncio.run(loop.run_episode(spec(robot, task, 7, time_limit_s=4.0)))
+    finally:
+        loop.close()
+    assert result.stats.policy_errors == 8 and [n for n, _ in errors.seen] == ["RemotePolicyError"] * 8
+    # the last good chunk's spare rows ran out: the arm held, no row of a bad reply ran
+    assert result.stats.starved > 0 and result.reason == "time_limit"
+    assert all(r.command.source == "hold" for r in sink.records if r.starved)
+    assert policy.calls > 11  # it kept asking and got chunks again
+    assert not result.reason.startswith("aborted")
+
+
+def test_remote_policy_error_before_any_chunk_aborts(stack: SimStack, robot: RobotDescription,
+                                                    task: TaskConfig) -> None:
+    policy = Wrapped(build_policy("scripted", stack, robot), remote_fail_at={1})
+    result = run(stack, policy, spec(robot, task, 8))
+    assert result.reason.startswith("aborted: policy failed: RemotePolicyError")
     assert at_rest(stack)
 
 
