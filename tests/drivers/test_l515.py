@@ -147,8 +147,12 @@ def stream_steady(sw: SoftwareL515, cam: L515Camera, numbers: list[int]) -> None
 # --- alignment (recorded, played back) -------------------------------------------------
 
 
-def record(sw: SoftwareL515, path: Path, numbers: list[int]) -> None:
-    """Record software frames `numbers` (30 fps stamps) to a librealsense .bag at `path`."""
+def record(sw: SoftwareL515, path: Path, numbers: list[int], *, paced: bool = False) -> None:
+    """Record software frames `numbers` (30 fps stamps) to a librealsense .bag at `path`.
+
+    A real-time playback replays the recording's own cadence: `paced` records at 30 fps
+    (the tests play back as fast as frames are taken, and need not wait).
+    """
     rec = rs.recorder(str(path), sw.dev, False)
     sensors = rec.query_sensors()
     for s in sensors:
@@ -156,6 +160,8 @@ def record(sw: SoftwareL515, path: Path, numbers: list[int]) -> None:
         s.start(lambda f: None)
     t0 = now_ms()
     for n in numbers:
+        if paced:
+            time.sleep(max(0.0, (t0 + n * PERIOD_MS - now_ms()) / 1e3))
         sw.inject(n, t0 + n * PERIOD_MS)
     for s in sensors:
         s.stop()
