@@ -55,7 +55,7 @@ class L515Config(StrictModel):
     color_width: Annotated[int, Field(gt=0, le=1920)] = 1280
     color_height: Annotated[int, Field(gt=0, le=1080)] = 720
     # One rate for both streams, so the syncer pairs every colour frame with a depth frame.
-    # The L515 streams depth at 30 fps; colour at 6, 15, 30 or 60 depending on size.
+    # The L515's depth modes are 30 fps; which colour rates exist is checked on the device.
     fps: Annotated[int, Field(gt=0, le=60)] = 30
     depth: bool = True
     # 640x480 is the L515's default depth mode; 1024x768 has 2.6x the pixels to align.
