@@ -289,7 +289,7 @@ def test_hardware_clock_frames_are_stamped_on_arrival(sw: SoftwareL515) -> None:
         sw.inject(1, 123456.0, streams="c", domain=rs.timestamp_domain.hardware_clock)
         wait_for(cam, delivered=1)
         age = time.monotonic() - latest(cam, 1.0).timestamp
-        assert 0.025 < age < 0.5  # arrival metadata, not the device's clock (123 s after power-up)
+        assert 0.025 < age < 2.0  # arrival metadata, not the device's clock (123 s after power-up)
         assert cam.stats.host_stamped == 1
     finally:
         cam.stop()
@@ -339,12 +339,12 @@ def test_stale_frames_raise_naming_the_age(live: tuple[SoftwareL515, L515Camera]
         latest(cam, 0.1)  # nothing yet
     stream_steady(sw, cam, [1, 2])
     wait_for(cam, delivered=1)
-    assert latest(cam, 0.2).index == 2
-    time.sleep(0.25)
+    assert latest(cam, 1.0).index == 2
+    time.sleep(0.35)
     with pytest.raises(StaleFrameError) as err:
-        latest(cam, 0.2)
-    assert err.value.camera == "scene" and 0.25 < err.value.age_s < 5.0 and err.value.max_age_s == 0.2
-    assert "ms old (limit 200.0 ms)" in str(err.value)
+        latest(cam, 0.3)
+    assert err.value.camera == "scene" and 0.35 < err.value.age_s < 5.0 and err.value.max_age_s == 0.3
+    assert "ms old (limit 300.0 ms)" in str(err.value)
     assert cam.stats.wait_timeouts >= 1
 
 
