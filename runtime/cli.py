@@ -65,6 +65,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--robot-ip", default=None, help="the Franka's address (with --robot fr3)")
     p.add_argument("--zenoh", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
                    help="zenoh endpoint for camera frames and HIL status (with --robot fr3)")
+    p.add_argument("--camera", default="zenoh", choices=("zenoh", "l515"),
+                   help="with --robot fr3: scene frames over zenoh (the HIL server's, default) or "
+                        "from a RealSense L515 on this machine (docs/hardware.md); with the L515 "
+                        "use a loop config with max_frame_age_s 0.1")
+    p.add_argument("--camera-config", type=Path, default=None, metavar="FILE",
+                   help="with --camera l515: the L515 YAML (serial, modes; default: built-in)")
     p.add_argument("--no-hil", action="store_true",
                    help="with --robot fr3: a real robot, no HIL server (success is unlabelled)")
     p.add_argument("--realtime", action="store_true",
@@ -155,8 +161,13 @@ def _build(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConf
         return stack, build_policy(args.policy, stack, robot, args.checkpoint)
     from vlaconf.runtime.hw_stack import build_hw_policy, build_hw_stack
 
+    l515 = None
+    if args.camera == "l515":
+        from vlaconf.drivers.l515 import load_l515_config
+
+        l515 = load_l515_config(args.camera_config)
     hw = build_hw_stack(robot, task, loop_cfg, robot_ip=args.robot_ip, hil=not args.no_hil,
-                        zenoh_connect=[args.zenoh])
+                        zenoh_connect=[args.zenoh], camera_source=args.camera, l515=l515)
     try:
         return hw, build_hw_policy(args.policy, robot, task)
     except BaseException:
