@@ -55,9 +55,11 @@ class RosBridgeConfig(StrictModel):
     # Images at most this often [Hz, wall clock]: a 1280x720 rgb8 frame is 2.7 MB, so 5 Hz
     # (14 MB/s at full size) is plenty for an operator's view and leaves the network alone.
     image_hz: Annotated[float, Field(gt=0, le=30)] = 5.0
-    # Wider frames are downscaled (area filter) to this width [px] on the bridge's thread:
-    # 640x360 is a quarter of the bytes of the L515's 1280x720. None publishes full size.
-    image_max_width: Annotated[int, Field(ge=16, le=4096)] | None = 640
+    # Wider frames are downscaled (area filter) to this width [px] on the bridge's thread.
+    # 480x270 rgb8 (389 KB) fits Fast DDS's default 512 KB shared-memory segment; larger
+    # frames go out as UDP fragments, and here best effort then lost a third of 640 px frames
+    # and rclpy's publish held the GIL (stalling the loop) 1.5-12 ms. None: full size.
+    image_max_width: Annotated[int, Field(ge=16, le=4096)] | None = 480
     # Diagnostics at most this often [Hz, wall clock], and always on a supervisor state change,
     # so a handoff is never missed; 5 Hz is above diagnostic_aggregator's 1 Hz expectation.
     diagnostics_hz: Annotated[float, Field(gt=0, le=100)] = 5.0

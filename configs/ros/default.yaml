@@ -4,7 +4,7 @@ namespace: null          # /vlaconf/<robot>
 node_name: vlaconf_bridge
 camera: scene            # null: no image topic
 image_hz: 5.0            # wall-clock rate cap [Hz]
-image_max_width: 640     # downscale wider frames [px]; null: full size
+image_max_width: 480     # downscale wider frames [px]; null: full size
 diagnostics_hz: 5.0      # wall-clock rate cap [Hz]; supervisor state changes always publish
 domain_id: null          # ROS_DOMAIN_ID, else 0
 discovery: null          # ROS_AUTOMATIC_DISCOVERY_RANGE, else localhost

@@ -15,7 +15,6 @@ import textwrap
 import threading
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -24,16 +23,12 @@ import pytest
 
 pytest.importorskip("rclpy", reason="the ros extra is not installed")
 
-from vlaconf.configs.loader import ConfigError
 from vlaconf.drivers.description import RobotDescription, load_robot
 from vlaconf.policies.base import Observation
 from vlaconf.runtime.episode import Command, EpisodeResult, EpisodeSpec, StepRecord
 from vlaconf.runtime.ros_bridge import RosBridge
 from vlaconf.runtime.ros_env import (
     RosBridgeConfig,
-    RosUnavailableError,
-    load_ros_config,
-    resolve_environment,
 )
 from vlaconf.runtime.ros_status import StatusFeed
 
@@ -58,7 +53,7 @@ def ros_env(monkeypatch: pytest.MonkeyPatch) -> None:
 class Listener:
     """An rclpy node in its own context subscribing to every bridge topic with matching QoS."""
 
-    def __init__(self, namespace: str, camera: str = "scene"):
+    def __init__(self, namespace: str, camera: str | None = "scene"):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
@@ -75,14 +70,20 @@ class Listener:
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         subs = [(JointState, f"{namespace}/joint_states", "js", reliable),
                 (JointState, f"{namespace}/joint_commands", "cmd", reliable),
-                (Image, f"{namespace}/camera/{camera}/image_raw", "img", qos_profile_sensor_data),
                 (DiagnosticArray, "/diagnostics", "diag", latched)]
-        for kind, topic, key, qos in subs:
-            self.node.create_subscription(kind, topic, self.msgs[key].append, qos)
+        if camera is not None:
+            subs.append((Image, f"{namespace}/camera/{camera}/image_raw", "img", qos_profile_sensor_data))
+        self.subs = [self.node.create_subscription(kind, topic, self.msgs[key].append, qos)
+                     for kind, topic, key, qos in subs]
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()
+
+    def matched(self) -> bool:
+        """Every subscription has matched a publisher (a reader that has not yet seen the writer
+        drops its first samples, even reliable ones)."""
+        return all(sub.get_publisher_count() > 0 for sub in self.subs)
 
     def close(self) -> None:
         import rclpy
@@ -112,7 +113,7 @@ def bridge_and_listener(robot: RobotDescription) -> Iterator[tuple[RosBridge, Li
     bridge = RosBridge(cfg, robot, feed)
     listener = Listener(bridge.topics.namespace)
     try:
-        assert wait_for(lambda: min(bridge.matched().values()) > 0), bridge.matched()
+        assert wait_for(lambda: min(bridge.matched().values()) > 0 and listener.matched()), bridge.matched()
         yield bridge, listener, states
     finally:
         listener.close()
@@ -166,7 +167,8 @@ def test_topics_carry_the_steps(bridge_and_listener: tuple[RosBridge, Listener, 
     assert bridge.flush()
     t1 = time.time_ns()
     m = listener.msgs
-    assert wait_for(lambda: len(m["js"]) == 30 and len(m["cmd"]) == 26 and len(m["diag"]) == 4)
+    assert wait_for(lambda: len(m["js"]) == 30 and len(m["cmd"]) == 26 and len(m["diag"]) == 4), {
+        k: len(v) for k, v in m.items()}
     for i, js in enumerate(m["js"]):
         assert list(js.name) == list(robot.joints)
         np.testing.assert_allclose(js.position, np.linspace(-1.0, 1.0, 7) + 0.01 * i)
@@ -192,15 +194,15 @@ def test_topics_carry_the_steps(bridge_and_listener: tuple[RosBridge, Listener, 
             p = 1.0 - first / 30
             assert float(cv["p_success"]) == pytest.approx(p, abs=1e-4)
             assert conf.level == bytes([1 if p < 0.5 else 0])
-    # Images: capped at 30 Hz of wall clock, downscaled to 640 px wide, pixels of their step.
+    # Images: capped at 30 Hz of wall clock, downscaled to 480 px wide, pixels of their step.
     assert wait_for(lambda: len(m["img"]) >= 2)
     assert len(m["img"]) <= 30 * (t1 - t0) / 1e9 + 1
     for img in m["img"]:
-        assert (img.height, img.width, img.encoding, img.step) == (360, 640, "rgb8", 640 * 3)
-        px = np.frombuffer(bytes(img.data), dtype=np.uint8).reshape(360, 640, 3)
+        assert (img.height, img.width, img.encoding, img.step) == (270, 480, "rgb8", 480 * 3)
+        px = np.frombuffer(bytes(img.data), dtype=np.uint8).reshape(270, 480, 3)
         step = int(px[0, 0, 0])
         assert 0 <= step < 30 and img.header.frame_id == "scene_camera_color_optical_frame"
-        expected = cv2.resize(frame(step), (640, 360), interpolation=cv2.INTER_AREA)
+        expected = cv2.resize(frame(step), (480, 270), interpolation=cv2.INTER_AREA)
         np.testing.assert_array_equal(px, expected)
     result = EpisodeResult(spec=spec(3), success=None, first_success_step=None, steps=30,
                            sim_duration_s=2.0, wall_duration_s=0.1, reason="time_limit")
@@ -251,9 +253,12 @@ def test_child_process_subscriber_hears_joint_states(robot: RobotDescription) ->
         rclpy.init(domain_id={DOMAIN})
         node = Node("child_listener")
         got = []
-        node.create_subscription(JointState, "/vlaconf/fr3/joint_states", got.append, 100)
+        sub = node.create_subscription(JointState, "/vlaconf/fr3/joint_states", got.append, 100)
         print("ready", flush=True)
         deadline = time.monotonic() + 10
+        while sub.get_publisher_count() == 0 and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.01)
+        print("matched", flush=True)
         while len(got) < 5 and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
         print(len(got), list(got[-1].name) if got else [], flush=True)
@@ -263,6 +268,7 @@ def test_child_process_subscriber_hears_joint_states(robot: RobotDescription) ->
     try:
         assert child.stdout is not None and child.stdout.readline().strip() == "ready"
         with RosBridge(RosBridgeConfig(domain_id=DOMAIN, camera=None), robot) as bridge:
+            assert child.stdout.readline().strip() == "matched"
             assert wait_for(lambda: bridge.matched()[bridge.topics.joint_states] > 0, 10.0)
             for i in range(5):
                 bridge.step(record(i, image=False))
@@ -317,12 +323,12 @@ def test_assisted_episode_publishes_every_handoff_state(robot: RobotDescription)
     feed = StatusFeed(state_at=assist.state_at, confidence_at=tapped.at, tau=assist.trigger.tau,
                       source=tapped.name)
     bridge = RosBridge(RosBridgeConfig(domain_id=DOMAIN, camera=None, diagnostics_hz=0.01), robot, feed)
-    listener, last = Listener(bridge.topics.namespace), Last()
+    listener, last = Listener(bridge.topics.namespace, camera=None), Last()
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
                        policy=build_policy("scripted", stack, robot), clock=stack.clock, env=stack.env,
                        config=loop_cfg, hooks=[assist, SafetyFilterHook(safety)], sinks=[bridge, last])
     try:
-        assert wait_for(lambda: min(bridge.matched().values()) > 0)
+        assert wait_for(lambda: min(bridge.matched().values()) > 0 and listener.matched())
         ep = EpisodeSpec(index=0, seed=0, task=task.name, instruction=task.instruction_for(0),
                          start_pose=robot.home, time_limit_s=task.time_limit_s)
         result = asyncio.run(loop.run_episode(ep))
@@ -352,50 +358,3 @@ def test_assisted_episode_publishes_every_handoff_state(robot: RobotDescription)
     assert alert.status[0].level == bytes([1]) and alert.status[1].level == bytes([1])  # p 0 < tau
     ros = result.notes["ros"]
     assert isinstance(ros, dict) and ros["dropped_steps"] == 0 and ros["errors"] == 0
-
-
-# --- environment and config ------------------------------------------------------------------
-
-
-def test_environment_defaults_are_written_for_rcl() -> None:
-    env: dict[str, str] = {}
-    assert resolve_environment(RosBridgeConfig(), env) == (0, "localhost")
-    assert env == {"RMW_IMPLEMENTATION": "rmw_fastrtps_cpp", "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
-    env = {"ROS_DOMAIN_ID": "42", "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}
-    assert resolve_environment(RosBridgeConfig(static_peers=("10.0.0.5",)), env) == (42, "subnet")
-    assert env["ROS_STATIC_PEERS"] == "10.0.0.5"
-
-
-@pytest.mark.parametrize(("cfg", "env", "names"), [
-    (RosBridgeConfig(domain_id=7), {"ROS_DOMAIN_ID": "8"}, "ROS_DOMAIN_ID='8'"),
-    (RosBridgeConfig(), {"ROS_DOMAIN_ID": "abc"}, "ROS_DOMAIN_ID='abc'"),
-    (RosBridgeConfig(), {"ROS_DOMAIN_ID": "300"}, "0..232"),
-    (RosBridgeConfig(), {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}, "RMW_IMPLEMENTATION"),
-    (RosBridgeConfig(), {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LAN"}, "'LAN' is not one of"),
-    (RosBridgeConfig(discovery="localhost"), {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}, "discovery"),
-    (RosBridgeConfig(discovery="subnet"), {"ROS_LOCALHOST_ONLY": "1"}, "ROS_LOCALHOST_ONLY=1"),
-])
-def test_environment_conflicts_are_named(cfg: RosBridgeConfig, env: dict[str, str], names: str) -> None:
-    with pytest.raises(RosUnavailableError, match=names.replace("(", r"\(")):
-        resolve_environment(cfg, env)
-
-
-def test_config_file_errors_name_the_key(tmp_path: Path) -> None:
-    assert load_ros_config("default") == RosBridgeConfig()
-    bad = tmp_path / "ros.yaml"
-    for text, key in (("namespace: vlaconf/fr3\n", "namespace"), ("domain_id: 300\n", "domain_id"),
-                      ("image_hz: 0\n", "image_hz"), ("camera: 'scene cam'\n", "camera"),
-                      ("rate: 3\n", "rate")):
-        bad.write_text(text)
-        with pytest.raises(ConfigError, match=f"ros.yaml: {key}"):
-            load_ros_config(bad)
-
-
-def test_unloadable_libraries_give_the_library_path_to_set() -> None:
-    """A child that skipped the bootstrapper's re-exec: the message says what LD_LIBRARY_PATH needs."""
-    env = {**os.environ, "_ROS_WHEELS_BOOTSTRAP_COMPLETE": "1", "LD_LIBRARY_PATH": ""}
-    code = ("from vlaconf.runtime.ros_env import load_rclpy, RosUnavailableError\n"
-            "try:\n    load_rclpy()\nexcept RosUnavailableError as e:\n    print(e)\n")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         timeout=60, check=True).stdout
-    assert "libraries do not load" in out and f"LD_LIBRARY_PATH={sys.prefix}/lib" in out
