@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import cast
 
 import numpy as np
 from ruckig import ControlInterface, InputParameter, Result, Ruckig, Trajectory
@@ -84,23 +84,26 @@ class TransitionPlanner:
     def __init__(self, limits: JointLimits, dynamics_factor: float):
         self.limits = limits.scaled(dynamics_factor)
         self._otg = Ruckig(7)
-        self._inp = InputParameter(7)
-        self._inp.max_velocity = self.limits.dq_max.tolist()
-        self._inp.max_acceleration = self.limits.ddq_max.tolist()
-        self._inp.max_jerk = self.limits.jerk_max.tolist()
+        # one input per interface, the constant fields set once (each set converts a list)
+        self._inputs = {}
+        for interface in (ControlInterface.Position, ControlInterface.Velocity):
+            inp = InputParameter(7)
+            inp.max_velocity = self.limits.dq_max.tolist()
+            inp.max_acceleration = self.limits.ddq_max.tolist()
+            inp.max_jerk = self.limits.jerk_max.tolist()
+            inp.control_interface = interface
+            inp.target_velocity, inp.target_acceleration = [0.0] * 7, [0.0] * 7
+            self._inputs[interface] = inp
+        self._q_min, self._q_max = self.limits.q_min.tolist(), self.limits.q_max.tolist()
+        self._floor = (self.limits.q_min - _POS_TOL).tolist()
+        self._ceiling = (self.limits.q_max + _POS_TOL).tolist()
 
-    def _calculate(self, q: FloatArray, dq: FloatArray, ddq: FloatArray, *,
-                   target: FloatArray | None) -> Trajectory:
-        inp = self._inp
-        inp.current_position, inp.current_velocity = q.tolist(), dq.tolist()
-        inp.current_acceleration = ddq.tolist()
-        if target is None:
-            inp.control_interface = ControlInterface.Velocity
-            inp.target_position = q.tolist()  # unused by the velocity interface
-        else:
-            inp.control_interface = ControlInterface.Position
-            inp.target_position = target.tolist()
-        inp.target_velocity, inp.target_acceleration = [0.0] * 7, [0.0] * 7
+    def _calculate(self, q: list[float], dq: list[float], ddq: list[float], *,
+                   target: list[float] | None) -> Trajectory:
+        """Ruckig's plan to rest at `target`, or (None) to zero velocity and acceleration."""
+        inp = self._inputs[ControlInterface.Velocity if target is None else ControlInterface.Position]
+        inp.current_position, inp.current_velocity, inp.current_acceleration = q, dq, ddq
+        inp.target_position = q if target is None else target  # the velocity interface ignores it
         traj = Trajectory(7)
         res = self._otg.calculate(inp, traj)
         if res not in (Result.Working, Result.Finished):
@@ -109,13 +112,13 @@ class TransitionPlanner:
 
     def _inside(self, traj: Trajectory) -> bool:
         """Whether the trajectory's positions stay inside the limits (within round-off)."""
-        lo, hi = position_range(traj)
-        return not (np.any(lo < self.limits.q_min - _POS_TOL) or np.any(hi > self.limits.q_max + _POS_TOL))
+        lows, highs = _position_range(traj)
+        return all(lo >= m for lo, m in zip(lows, self._floor, strict=True)) and \
+            all(hi <= m for hi, m in zip(highs, self._ceiling, strict=True))
 
     def safe_stop(self, q: FloatArray, dq: FloatArray, ddq: FloatArray | None = None) -> TransitionPlan:
         """Brake to rest through the velocity interface."""
-        acc = np.zeros(7) if ddq is None else ddq
-        traj = self._calculate(np.asarray(q, float), np.asarray(dq, float), acc, target=None)
+        traj = self._calculate(_floats(q), _floats(dq), _floats(ddq), target=None)
         if not self._inside(traj):
             raise TransitionError("the arm cannot stop inside its position limits from this state")
         return TransitionPlan("safe_stop", [_Segment(0.0, traj)])
@@ -123,59 +126,74 @@ class TransitionPlanner:
     def to_target(self, q: FloatArray, dq: FloatArray, target: FloatArray, *, kind: str,
                   ddq: FloatArray | None = None) -> TransitionPlan:
         """Time-optimal move from the measured state to rest at `target` (inside the limits)."""
-        tgt = np.asarray(target, dtype=np.float64)
-        if not np.all(np.isfinite(tgt)) or np.any(tgt < self.limits.q_min) or np.any(tgt > self.limits.q_max):
-            raise TransitionError(f"{kind}: target {tgt.tolist()} is not finite or outside the limits")
-        q0, dq0 = np.asarray(q, float), np.asarray(dq, float)
-        acc = np.zeros(7) if ddq is None else np.asarray(ddq, float)
-        traj = self._calculate(q0, dq0, acc, target=tgt)
+        tgt = _floats(target)
+        inside = all(lo <= x <= hi for x, lo, hi in zip(tgt, self._q_min, self._q_max, strict=False))
+        if len(tgt) != 7 or not inside:  # NaN compares False: refused too
+            raise TransitionError(f"{kind}: target {tgt} is not finite or outside the limits")
+        traj = self._calculate(_floats(q), _floats(dq), _floats(ddq), target=tgt)
         if not self._inside(traj):
             raise TransitionError(f"{kind}: the arm cannot stay inside its position limits from this state")
         return TransitionPlan(kind, [_Segment(0.0, traj)])
 
 
+def _floats(x: FloatArray | None) -> list[float]:
+    """A (7,) joint vector as floats (None: zeros), for Ruckig's inputs."""
+    return [0.0] * 7 if x is None else cast(list[float], np.asarray(x, dtype=np.float64).tolist())
+
+
 def position_range(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
-    """Exact (min, max) per joint [rad] of the positions `traj.at_time` gives on [0, duration].
+    """Exact (min, max) per joint [rad] of the positions `traj.at_time` gives on [0, duration]."""
+    lows, highs = _position_range(traj)
+    return np.array(lows), np.array(highs)
+
+
+def _position_range(traj: Trajectory) -> tuple[list[float], list[float]]:
+    """(min, max) per joint as float lists; see `position_range`.
 
     Ruckig integrates each joint through constant-jerk segments (t, p, v, a, j): at most two
-    brake segments, seven profile segments, then constant acceleration up to the plan's
-    duration. Positions are continuous, so the extremes are the first start, every
-    segment's end and the roots of v + a s + j s^2 / 2 inside a segment. Plain floats:
-    about 35 short segments make numpy's per-call overhead cost twice as much.
+    brake segments, seven profile segments whose boundary states it stores, then constant
+    acceleration up to the plan's duration. Positions are continuous, so the extremes are
+    the boundary positions and the roots of v + a s + j s^2 / 2 inside a segment; a profile
+    segment has one only if v or a changes sign strictly inside it. Plain floats: on these
+    short lists numpy's per-call overhead costs twice as much.
     """
     if len(traj.profiles) != 1:  # plans here have no intermediate waypoints
         raise TransitionError(f"expected a one-section trajectory, got {len(traj.profiles)} sections")
     duration = float(traj.duration)
     lows, highs = [], []
     for prof in traj.profiles[0]:
-        lo, hi = _joint_range(_segments(prof, duration))
+        t, p, v, a = prof.t, prof.p, prof.v, prof.a
+        lo, hi = min(p), max(p)
+        # A root strictly inside needs v to change sign, or a (a dip of v and back).
+        segs = [(ti, pi, vi, ai, ji)
+                for ti, pi, vi, v1, ai, a1, ji in zip(t, p, v, v[1:], a, a[1:], prof.j, strict=False)
+                if vi * v1 < 0 or ai * a1 < 0]
+        brake = prof.brake
+        t_brake = float(brake.duration)
+        if t_brake > 0:
+            bt, bp, bv, ba, bj = brake.t, brake.p, brake.v, brake.a, brake.j
+            lo, hi = min(lo, bp[0]), max(hi, bp[0])  # the plan's start; the brake ends at p[0]
+            segs.append((bt[0], bp[0], bv[0], ba[0], bj[0]))
+            if bt[1] > 0:  # else its slot is unset
+                lo, hi = min(lo, bp[1]), max(hi, bp[1])
+                segs.append((bt[1], bp[1], bv[1], ba[1], bj[1]))
+        hold = duration - t_brake - sum(t)  # at constant acceleration after the profile
+        if hold > 0:
+            end = p[7] + hold * (v[7] + hold * a[7] / 2)
+            lo, hi = min(lo, end), max(hi, end)
+            segs.append((hold, p[7], v[7], a[7], 0.0))
+        lo, hi = _interior_range(segs, lo, hi)
         lows.append(lo)
         highs.append(hi)
-    return np.array(lows), np.array(highs)
+    return lows, highs
 
 
-def _segments(prof: Any, duration: float) -> list[tuple[float, float, float, float, float]]:
-    """(duration, p, v, a, jerk) of each segment of one joint's profile, in time order."""
-    brake, segs = prof.brake, []
-    t_brake = float(brake.duration)
-    if t_brake > 0:
-        bt, bp, bv, ba, bj = brake.t, brake.p, brake.v, brake.a, brake.j
-        segs.append((bt[0], bp[0], bv[0], ba[0], bj[0]))
-        if bt[1] > 0:  # else its slot is unset
-            segs.append((bt[1], bp[1], bv[1], ba[1], bj[1]))
-    t, p, v, a = prof.t, prof.p, prof.v, prof.a
-    segs.extend(zip(t, p, v, a, prof.j, strict=False))
-    segs.append((duration - t_brake - sum(t), p[7], v[7], a[7], 0.0))  # held after the profile
-    return segs
-
-
-def _joint_range(segs: list[tuple[float, float, float, float, float]]) -> tuple[float, float]:
-    lo = hi = segs[0][1]
+def _interior_range(segs: list[tuple[float, float, float, float, float]], lo: float,
+                    hi: float) -> tuple[float, float]:
+    """(lo, hi) widened by every segment's zero-velocity points strictly inside it."""
     for t, p, v, a, j in segs:
         if t <= 0:
             continue
-        x = p + t * (v + t * (a / 2 + t * j / 6))  # the segment's end
-        lo, hi = (x, hi) if x < lo else (lo, x) if x > hi else (lo, hi)
         if j != 0:
             disc = a * a - 2 * j * v
             if disc < 0:
