@@ -304,9 +304,12 @@ class PathBounds:
         # Every joint's placement rows times every geometry's homogeneous centre (and |R| times
         # half-extents) in one matmul each; `_pick` keeps row 4 * joint + axis of geometry g,
         # giving (B, 3, G) arrays: world centres and world-aligned half-extents.
-        self._centres, self._halves = np.array(centre).T, np.array(half).T  # (4, G)
-        # (6, G) into [centre rows | half-extent rows] of the flattened (B, 2 * 4 * njoints * G)
-        self._pick = np.array([[(4 * j + k % 3) * n_geo + g + (k // 3) * 4 * (len(self._parents) + 1) * n_geo
+        # [placement | |placement|] rows (B, 4 * njoints, 8) @ this (8, 2G) gives both at once
+        self._centres_halves = np.zeros((8, 2 * n_geo))
+        self._centres_halves[:4, :n_geo] = np.array(centre).T
+        self._centres_halves[4:, n_geo:] = np.array(half).T
+        # (6, G): where centre axis k (k < 3) or half-extent axis k - 3 of geometry g lands
+        self._pick = np.array([[(4 * j + k % 3) * 2 * n_geo + (k // 3) * n_geo + g
                                 for g, j in enumerate(joint)] for k in range(6)])
         self._radius = np.array(radius)
 
@@ -350,34 +353,39 @@ class PathBounds:
         self._clear_above = np.array(offsets)[np.array(pg, dtype=np.int64) // len(self._solid)] + BROAD_MARGIN
         self._order = np.array(solid_k + plane_k + other, dtype=np.int64)
         self._n_other = len(other)
-        self._buffers: dict[int, tuple[FloatArray, FloatArray]] = {}
+        self._buffers: dict[int, tuple[FloatArray, FloatArray]] = {}  # by batch size
 
     def kinematics(self, qs: FloatArray) -> FloatArray:
         """(B, njoints, 4, 4) world placements of every joint (0: the world) at qs (B, nq).
 
-        The returned array is reused by the next call with the same B."""
+        A view into a buffer reused by the next call with the same B."""
+        return self._kinematics(qs)[:, :, :, :4]
+
+    def _kinematics(self, qs: FloatArray) -> FloatArray:
+        """(B, njoints, 4, 8): placements, then room for their absolute values."""
         b, nj = len(qs), len(self._parents)
         if b not in self._buffers:
             coef = np.ones((b, nj, 1, 3))
-            out = np.empty((b, nj + 1, 4, 4))
-            out[:, 0] = np.eye(4)
-            self._buffers[b] = coef, out
-        coef, out = self._buffers[b]
+            wide = np.empty((b, nj + 1, 4, 8))
+            wide[:, 0, :, :4] = np.eye(4)
+            self._buffers[b] = coef, wide
+        coef, wide = self._buffers[b]
+        out = wide[:, :, :, :4]
         qq = qs[:, self._qidx]
         np.sin(qq, out=coef[:, :, 0, 1])
         np.cos(qq, out=coef[:, :, 0, 2])
         local = np.matmul(coef, self._basis).reshape(b, nj, 4, 4)
         for i, p in enumerate(self._parents):
             np.matmul(out[:, p], local[:, i], out=out[:, i + 1])
-        return out
+        return wide
 
     def near_pairs(self, qs: FloatArray) -> list[int]:
         """Sorted keys i * n_pairs + k of the (configuration i, pair k) that may touch."""
         b, n = len(qs), len(self._ia)
-        rows = self.kinematics(qs).reshape(b, -1, 4)  # (B, 4 * njoints, 4)
-        both = np.concatenate([np.matmul(rows, self._centres).reshape(b, -1),
-                               np.matmul(np.abs(rows), self._halves).reshape(b, -1)], axis=1)
-        ce = np.take(both, self._pick, axis=1)  # (B, 6, G): world centres, world half-extents
+        wide = self._kinematics(qs)
+        np.abs(wide[:, :, :, :4], out=wide[:, :, :, 4:])
+        both = np.matmul(wide.reshape(b, -1, 8), self._centres_halves)  # (B, 4 * njoints, 2G)
+        ce = np.take(both.reshape(b, -1), self._pick, axis=1)  # (B, 6, G): centres, half-extents
         c, e = ce[:, :3], ce[:, 3:]
         ends = np.take(ce, self._ab, axis=2)  # (B, 6, 2 * pairs): first, then second geometries
         d = ends[:, :3, :n] - ends[:, :3, n:]
