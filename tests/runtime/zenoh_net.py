@@ -35,7 +35,8 @@ def non_loopback_ipv4() -> str | None:
     return None if addr.startswith("127.") else addr
 
 
-def wait_for(cond: Callable[[], bool], timeout_s: float = 3.0, what: str = "condition") -> None:
+def wait_for(cond: Callable[[], bool], timeout_s: float = 10.0, what: str = "condition") -> None:
+    """Poll `cond`; generous by default: the CI machine is shared, and only a failure waits it out."""
     deadline = time.monotonic() + timeout_s
     while not cond():
         if time.monotonic() > deadline:
