@@ -4,8 +4,8 @@
 a liveliness token `vlaconf/<r>/alive` (a second runtime with the same robot name is
 refused at start), the `vlaconf/<r>/status` queryable, the alert lifecycle and the
 `ClaimArbiter` the control plane decides claims with. Publishing never blocks the
-control loop: the loop thread encodes and enqueues (a bounded queue; a full queue
-drops and counts), one thread owns every `put`.
+control loop: the loop thread snapshots and enqueues (a bounded queue; a full queue
+drops and counts); one thread encodes and owns every `put`.
 
 `TelemetrySink` is a `StepSink`: after each cycle's command is sent it publishes the
 state (q, dq, gripper, commanded target, source), the confidence reading of that step
@@ -40,6 +40,7 @@ from vlaconf.runtime.telemetry_codec import (
     StateMsg,
     StatusMsg,
     SupervisorMsg,
+    WireError,
     encode_state,
 )
 from vlaconf.supervisor.handoff import Handoff, State
@@ -52,6 +53,15 @@ _STREAMS = {"state", "confidence"}
 
 class TelemetryError(RuntimeError):
     """The robot cannot join zenoh as configured (name taken, session closed)."""
+
+
+Payload = bytes | Msg | StateMsg
+
+
+def _encode(payload: Payload) -> bytes:
+    if isinstance(payload, bytes):
+        return payload
+    return encode_state(payload) if isinstance(payload, StateMsg) else payload.encode()
 
 
 class RobotTelemetry:
@@ -71,7 +81,7 @@ class RobotTelemetry:
         self.step: int | None = None
         self._lock = threading.Lock()
         # One item per call: a cycle's messages travel together (one wake-up of the thread).
-        self._queue: queue.Queue[list[tuple[str, bytes]] | None] = queue.Queue(maxsize=queue_size)
+        self._queue: queue.Queue[list[tuple[str, Payload]] | None] = queue.Queue(maxsize=queue_size)
         self._pubs: dict[str, Any] = {}
         self._check_unique(unique_timeout_s)
         self._token = session.liveliness().declare_token(self.keys.topic("alive"))
@@ -88,17 +98,17 @@ class RobotTelemetry:
 
     # --- publishing -------------------------------------------------------------------
 
-    def publish(self, topic: str, payload: bytes | Msg) -> None:
+    def publish(self, topic: str, payload: Payload) -> None:
         """Queue `payload` for `vlaconf/<robot>/<topic>`; never blocks (drops and counts when full)."""
         self.publish_many([(topic, payload)])
 
-    def publish_many(self, items: list[tuple[str, bytes | Msg]]) -> None:
-        """Queue several messages as one item, in order; never blocks."""
-        batch = [(t, p if isinstance(p, bytes) else p.encode()) for t, p in items]
+    def publish_many(self, items: list[tuple[str, Payload]]) -> None:
+        """Queue several messages as one item, in order; never blocks. Messages are encoded on
+        the publishing thread: pass nothing a caller will change afterwards."""
         try:
-            self._queue.put_nowait(batch)
+            self._queue.put_nowait(items)
         except queue.Full:
-            self.dropped += len(batch)
+            self.dropped += len(items)
             if self.dropped == 1:
                 log.warning("telemetry queue full: dropping messages (is the network down?)")
 
@@ -122,10 +132,10 @@ class RobotTelemetry:
 
     def _drain(self) -> None:
         while (batch := self._queue.get()) is not None:
-            for topic, data in batch:
+            for topic, payload in batch:
                 try:
-                    self._publisher(topic).put(data)
-                except zenoh.ZError as exc:
+                    self._publisher(topic).put(_encode(payload))
+                except (zenoh.ZError, WireError) as exc:
                     self.errors += 1
                     if self.errors == 1:
                         log.warning("telemetry put on %s failed: %s", topic, exc)
@@ -253,11 +263,12 @@ class TelemetrySink:
         obs, cmd, step = record.obs, record.command, record.step
         episode = self._spec.index if self._spec is not None else -1
         self.t.step = step
-        out: list[tuple[str, bytes | Msg]] = [("state", encode_state(StateMsg(
+        # Copies: the publishing thread encodes them later, after the loop has moved on.
+        out: list[tuple[str, Payload]] = [("state", StateMsg(
             episode=episode, step=step, source=cmd.source, starved=record.starved, success=record.success,
-            t=record.t, wall=time.time(), q=obs.q, dq=obs.dq, gripper_width=obs.gripper_width,
-            gripper_command=obs.gripper_command, target=cmd.q, gripper_target=cmd.gripper,
-            cycle_ms=record.cycle_ms)))]
+            t=record.t, wall=time.time(), q=obs.q.copy(), dq=obs.dq.copy(), gripper_width=obs.gripper_width,
+            gripper_command=obs.gripper_command, target=None if cmd.q is None else cmd.q.copy(),
+            gripper_target=cmd.gripper, cycle_ms=record.cycle_ms))]
         tau = None if self.supervisor is None else float(self.supervisor.trigger.tau)
         p = None if self.confidence is None else self.confidence.reading_at(obs.step)
         if p is not None and self.confidence is not None and np.isfinite(p):
