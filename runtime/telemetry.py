@@ -16,6 +16,7 @@ ALERT, and episode start and end. `publish_us` holds its per-step cost on the lo
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import secrets
@@ -184,7 +185,11 @@ class RobotTelemetry:
 
     def close(self) -> None:
         """Send what is queued, stop the thread, undeclare (the session is the caller's)."""
-        self.flush()
+        if not self.flush():
+            log.warning("telemetry: %d queued messages not sent at close", self._queue.qsize())
+            with contextlib.suppress(queue.Empty):  # make room for the stop mark; the rest is lost
+                while True:
+                    self._queue.get_nowait()
         self._queue.put(None)
         self._thread.join(timeout=2.0)
         for obj in (self._status, self._token, *self._pubs.values()):
