@@ -13,7 +13,7 @@ import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from rich.console import Console
 
@@ -25,8 +25,9 @@ from vlaconf.policies.experts import build_expert
 from vlaconf.policies.vla_checkpoint import VLACheckpointError
 from vlaconf.runtime.assist import AssistHook, ConfidenceSource
 from vlaconf.runtime.config import LoopConfig, load_loop_config
-from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec
+from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepSink
 from vlaconf.runtime.loop import ControlLoop
+from vlaconf.runtime.ros_env import RosUnavailableError
 from vlaconf.runtime.sim_stack import (
     POLICIES,
     AssistSpec,
@@ -41,6 +42,7 @@ from vlaconf.sim.task_config import BaseTaskConfig, load_task
 
 if TYPE_CHECKING:
     from vlaconf.runtime.hw_stack import HwStack
+    from vlaconf.runtime.ros_status import TappedConfidence
 
 
 def parser() -> argparse.ArgumentParser:
@@ -106,6 +108,11 @@ def parser() -> argparse.ArgumentParser:
                         "source 'expert-agreement', never as an estimate")
     p.add_argument("--record", type=Path, default=None, metavar="DIR",
                    help="record every episode to DIR (LeRobotDataset v3 layout, docs/dataset.md)")
+    p.add_argument("--ros", action="store_true",
+                   help="publish joint states, the camera and supervisor/confidence diagnostics "
+                        "on ROS 2 (rclpy, Fast DDS; docs/ros2.md)")
+    p.add_argument("--ros-config", default="default", metavar="NAME|FILE",
+                   help="with --ros: bridge settings (configs/ros/<name>.yaml or a path)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE",
                    help="also write the per-episode results and the summary as JSON")
     p.add_argument("-v", "--verbose", action="store_true", help="log warnings and details")
@@ -199,6 +206,44 @@ def _assist(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDes
     return AssistSpec(leader=sim_leader(stack, robot), source=source)
 
 
+class _Sink(StepSink, Protocol):
+    def close(self) -> None: ...
+
+
+def _sinks(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConfig,
+           stack: SimStack | HwStack, loop_cfg: LoopConfig, assist_hook: AssistHook | None,
+           tapped: TappedConfidence | None) -> list[_Sink]:
+    """Per-step sinks: the ROS 2 bridge first (its notes then reach the recording), then the
+    recorder. A sink that cannot start closes the ones already open."""
+    sinks: list[_Sink] = []
+    try:
+        if args.ros:
+            from vlaconf.runtime.ros_bridge import RosBridge
+            from vlaconf.runtime.ros_env import load_ros_config
+            from vlaconf.runtime.ros_status import StatusFeed
+
+            feed = StatusFeed(
+                state_at=None if assist_hook is None else assist_hook.state_at,
+                confidence_at=None if tapped is None else tapped.at,
+                tau=None if assist_hook is None else assist_hook.trigger.tau,
+                source=None if tapped is None else tapped.name)
+            sinks.append(RosBridge(load_ros_config(args.ros_config), robot, feed))
+        if args.record is not None:
+            from vlaconf.runtime.collect import record_sizes
+            from vlaconf.runtime.recorder import EpisodeRecorder
+
+            sizes = record_sizes(task)
+            cams = {c.name: sizes[c.name] for c in stack.cameras if c.name in sizes}
+            sinks.append(EpisodeRecorder.open(
+                args.record, cameras=cams, loop=loop_cfg, robot=robot.name,
+                supervisor_state=None if assist_hook is None else assist_hook.state_at))
+    except BaseException:
+        for sink in sinks:
+            sink.close()
+        raise
+    return sinks
+
+
 async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]:
     robot = load_robot(args.robot_config)
     task = load_task(args.task, args.suite)
@@ -213,22 +258,23 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
 
         policy = JudgedPolicy(policy, build_expert(stack.world, robot.build_pinocchio(),
                                                    robot.tcp_frame))
-    assist = _assist(args, stack, robot)
-    hooks = build_hooks(robot, loop_cfg, args.supervisor_config, assist)
-    assist_hook = next((h for h in hooks if isinstance(h, AssistHook)), None)
-    sinks = []
-    if args.record is not None:
-        from vlaconf.runtime.collect import record_sizes
-        from vlaconf.runtime.recorder import EpisodeRecorder
+    try:
+        assist = _assist(args, stack, robot)
+        tapped = None
+        if assist is not None and args.ros:
+            from vlaconf.runtime.ros_status import TappedConfidence
 
-        sizes = record_sizes(task)
-        cams = {c.name: sizes[c.name] for c in stack.cameras if c.name in sizes}
-        sinks.append(EpisodeRecorder.open(
-            args.record, cameras=cams, loop=loop_cfg, robot=robot.name,
-            supervisor_state=None if assist_hook is None else assist_hook.state_at))
+            tapped = TappedConfidence(assist.source)  # telemetry reads each step's reading
+            assist = AssistSpec(leader=assist.leader, source=tapped)
+        hooks = build_hooks(robot, loop_cfg, args.supervisor_config, assist)
+        assist_hook = next((h for h in hooks if isinstance(h, AssistHook)), None)
+        sinks = _sinks(args, robot, task, stack, loop_cfg, assist_hook, tapped)
+    except BaseException:
+        stack.close()
+        raise
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
                        clock=stack.clock, env=stack.env, config=loop_cfg, sinks=sinks,
-                       hooks=hooks, record_images=args.record is not None)
+                       hooks=hooks, record_images=args.record is not None or args.ros)
     results: list[EpisodeResult] = []
     try:
         for i in range(args.episodes):
@@ -279,6 +325,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         results = asyncio.run(run(args, console))
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)  # plain: one greppable line
+        return 2
+    except RosUnavailableError as exc:  # --ros without a working rclpy: nothing moved
+        print(f"ros error: {exc}", file=sys.stderr)
         return 2
     except VLACheckpointError as exc:  # a bad or missing policy checkpoint: nothing moved
         print(f"checkpoint error: {exc}", file=sys.stderr)
