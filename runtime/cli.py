@@ -101,11 +101,19 @@ def parser() -> argparse.ArgumentParser:
                    help="with --assist and a policy without features (the scripted expert): "
                         "inject low confidence in step windows, e.g. '40-60,120-130'; recorded "
                         "as source 'schedule', never as an estimate")
+    p.add_argument("--estimator", type=Path, default=None, metavar="CKPT",
+                   help="with --assist and --policy builtin: the calibrated VLAConf estimator "
+                        "(vlaconf-confidence train/calibrate) on the policy's features; tau is "
+                        "the supervisor config's trigger.tau (docs/dataset.md, feature columns)")
     p.add_argument("--expert-trigger", type=float, default=None, metavar="RAD",
                    help="with --assist in sim: hand over when the policy's chunk deviates from "
                         "the scripted expert's by more than RAD on a joint (or disagrees on the "
                         "gripper); privileged, for DAgger rollouts (docs/policy.md), recorded as "
                         "source 'expert-agreement', never as an estimate")
+    p.add_argument("--collect", action="store_true",
+                   help="calibration rollouts: unassisted episodes, each labelled by the operator "
+                        "by key at its end (y/n/u, a pedal mapped to keys works); the next one "
+                        "starts only after the operator confirms the scene is reset")
     p.add_argument("--record", type=Path, default=None, metavar="DIR",
                    help="record every episode to DIR (LeRobotDataset v3 layout, docs/dataset.md)")
     p.add_argument("--ros", action="store_true",
@@ -193,6 +201,15 @@ def _assist(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDes
         from vlaconf.runtime.dagger import ExpertAgreement
 
         source = ExpertAgreement(args.expert_trigger)
+    elif args.estimator is not None:
+        from vlaconf.runtime.assist import EstimatorConfidence
+        from vlaconf.runtime.features import load_estimator, policy_dims
+
+        try:  # widths and calibration checked here, before the first step
+            est = load_estimator(args.estimator, policy_dims(args.checkpoint))
+        except ValueError as exc:
+            raise ConfigError("--estimator", "", str(exc)) from exc
+        source = EstimatorConfidence(est)
     else:
         source = ScheduledConfidence.parse(args.trigger_script)
     if args.leader == "gello":
@@ -267,6 +284,12 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
             tapped = TappedConfidence(assist.source)  # telemetry reads each step's reading
             assist = AssistSpec(leader=assist.leader, source=tapped)
         hooks = build_hooks(robot, loop_cfg, args.supervisor_config, assist)
+        labeller = None
+        if args.collect:
+            from vlaconf.runtime.operator import OperatorLabeller
+
+            labeller = OperatorLabeller()
+            hooks.insert(0, labeller)  # the safety filter stays last
         assist_hook = next((h for h in hooks if isinstance(h, AssistHook)), None)
         sinks = _sinks(args, robot, task, stack, loop_cfg, assist_hook, tapped)
     except BaseException:
@@ -282,9 +305,18 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
             spec = EpisodeSpec(index=i, seed=seed, task=task.name,
                                instruction=task.instruction_for(seed), start_pose=robot.home,
                                time_limit_s=task.time_limit_s)
+            if labeller is not None and i > 0:
+                from vlaconf.runtime.operator import OperatorStop
+
+                try:
+                    labeller.confirm_reset(spec)
+                except OperatorStop:
+                    break
             result = await loop.run_episode(spec)
             results.append(result)
             console.print(_episode_line(result))
+            if labeller is not None and labeller.stop_requested:
+                break
     finally:
         loop.close()
         stack.close()
@@ -301,10 +333,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.episodes < 1:
         print("error: --episodes must be at least 1", file=sys.stderr)
         return 2
-    if args.assist and (args.trigger_script is None) == (args.expert_trigger is None):
-        print("error: --assist needs exactly one confidence source: --trigger-script WINDOWS "
-              "(scheduled low readings) or --expert-trigger RAD (sim: disagreement with the "
-              "scripted expert); the estimator's wiring is not in this CLI yet", file=sys.stderr)
+    sources = [args.trigger_script, args.expert_trigger, args.estimator]
+    if args.assist and sum(s is not None for s in sources) != 1:
+        print("error: --assist needs exactly one confidence source: --estimator CKPT (VLAConf on "
+              "the built-in VLA's features), --trigger-script WINDOWS (scheduled low readings) "
+              "or --expert-trigger RAD (sim: disagreement with the scripted expert)",
+              file=sys.stderr)
+        return 2
+    if args.estimator is not None and (not args.assist or args.policy != "builtin"):
+        print("error: --estimator needs --assist and --policy builtin (a policy with features)",
+              file=sys.stderr)
+        return 2
+    if args.collect and (args.assist or args.record is None):
+        print("error: --collect runs unassisted episodes for calibration: it needs --record DIR "
+              "and no --assist", file=sys.stderr)
         return 2
     if args.expert_trigger is not None and not args.assist:
         print("error: --expert-trigger needs --assist", file=sys.stderr)
