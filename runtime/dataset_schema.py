@@ -184,7 +184,7 @@ def base_schema() -> StepSchema:
     ))
 
 
-#: Per-step estimator output (a later issue); NaN when no estimate exists for the step.
+#: Per-step estimator output; NaN when no estimate exists for the step.
 CONFIDENCE = Column(name="confidence", dtype="float32", unit="1",
                     description="estimated probability of task success, NaN when absent")
 
@@ -197,6 +197,27 @@ def feature_column(name: str, size: int, *, description: str = "") -> Column:
     """A fixed-size float32 feature-tap column, e.g. ``features.backbone`` of ``size`` floats."""
     return Column(name=name, dtype="float32", shape=(size,), unit="1",
                   description=description or f"policy feature vector ({size} floats)")
+
+
+#: Pooled policy features per step, the VLAConf estimator's input (`runtime/features.py`).
+FEATURES_VISUAL, FEATURES_LANGUAGE = "features.visual", "features.language"
+#: frame_index of the observation the step's features were computed from.
+FEATURES_ORIGIN = "features.origin"
+
+
+def policy_feature_columns(visual: int, language: int) -> tuple[Column, Column, Column]:
+    """The feature columns of a recording with features: pooled visual (``visual`` floats) and
+    language (``language`` floats) token states of the chunk installed at the step, and its
+    origin step (-1 and NaN features when none was installed yet)."""
+    return (
+        feature_column(FEATURES_VISUAL, visual, description="masked mean of the policy's visual "
+                       "token states at its tap layer (newest installed chunk)"),
+        feature_column(FEATURES_LANGUAGE, language, description="masked mean of the policy's "
+                       "language token states at its tap layer (newest installed chunk)"),
+        Column(name=FEATURES_ORIGIN, dtype="int64", unit="1",
+               description="frame_index of the observation the features were computed from; "
+                           "-1 = no features yet"),
+    )
 
 
 def table_columns(table: Any, schema: StepSchema) -> dict[str, Any]:

@@ -3,6 +3,9 @@
 One dataset row per control step (observation state, the action that was due,
 the command source, cycle timing, starvation), one video frame per step and
 camera, and per-episode task, instruction, seed, success and first-success step.
+With `taps` (a `LatestTap` hook in the loop), each row also holds the pooled features
+of the chunk installed at that step and the step they were computed from, so labelled
+rollouts of a feature-tapping policy are estimator data as recorded.
 The format is documented in docs/dataset.md.
 """
 
@@ -19,6 +22,7 @@ from vlaconf.runtime.config import LoopConfig
 from vlaconf.runtime.dataset_schema import SUPERVISOR_STATE, StepSchema, VideoKey, base_schema
 from vlaconf.runtime.dataset_writer import DatasetWriter
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
+from vlaconf.runtime.features import LatestTap, feature_columns
 
 
 def _fit(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
@@ -34,26 +38,33 @@ def video_key(camera: str) -> str:
 
 class EpisodeRecorder:
     def __init__(self, writer: DatasetWriter, cameras: dict[str, tuple[int, int]],
-                 supervisor_state: Callable[[int], str | None] | None = None):
+                 supervisor_state: Callable[[int], str | None] | None = None,
+                 taps: LatestTap | None = None):
         """supervisor_state: step -> handoff state (the assist hook's `state_at`); when given,
-        the dataset has a `supervisor_state` column."""
+        the dataset has a `supervisor_state` column. taps: the loop's `LatestTap` hook; when
+        given, the dataset has the `features.*` columns."""
         self.writer = writer
         self._cameras = cameras  # name -> recorded (height, width)
         self._state_of = supervisor_state
+        self._taps = taps
 
     @classmethod
     def open(cls, root: Path, *, cameras: dict[str, tuple[int, int]], loop: LoopConfig,
              robot: str, schema: StepSchema | None = None,
-             supervisor_state: Callable[[int], str | None] | None = None) -> EpisodeRecorder:
+             supervisor_state: Callable[[int], str | None] | None = None,
+             taps: LatestTap | None = None) -> EpisodeRecorder:
         """cameras: name -> (height, width) [px] of the recorded video; frames of another
-        size are resized (area filter) before encoding."""
+        size are resized (area filter) before encoding. taps: see `__init__` (the same
+        object must be among the loop's hooks, or every row records missing features)."""
         keys = [VideoKey(name=video_key(n), height=h, width=w) for n, (h, w) in cameras.items()]
         schema = schema or base_schema()
         if supervisor_state is not None:
             schema = schema.with_columns(SUPERVISOR_STATE)
+        if taps is not None:
+            schema = schema.with_columns(*feature_columns(taps.dims))
         writer = DatasetWriter(root, schema=schema, fps=round(loop.control_hz),
                                robot_type=robot, video_keys=keys)
-        return cls(writer, dict(cameras), supervisor_state)
+        return cls(writer, dict(cameras), supervisor_state, taps)
 
     def start_episode(self, spec: EpisodeSpec) -> None:
         self.writer.start_episode(task=spec.task, instruction=spec.instruction, seed=spec.seed,
@@ -85,6 +96,9 @@ class EpisodeRecorder:
         if self._state_of is not None:
             # Hooks run before sinks each cycle, so the state of this step is known here.
             row["supervisor_state"] = self._state_of(record.step) or "autonomous"
+        if self._taps is not None:
+            # Chunks are installed (and their taps taken) before the sinks run each cycle.
+            row.update(self._taps.row())
         self.writer.add_step(row, frames if len(frames) == len(self._cameras) else None)
 
     def write_episode(self, *, task: str, instruction: str, seed: int,
