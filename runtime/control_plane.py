@@ -244,8 +244,14 @@ class RemoteLeader:
 
     @property
     def claimed(self) -> bool:
+        """The holder's claim, once its leader stream is live: the supervisor engages only with a
+        fresh reading to follow (a grant whose stream never starts lets the alert time out)."""
         a = self.control.arbiter
-        return a.holder is not None and not a.released
+        holder = a.holder
+        if holder is None or a.released:
+            return False
+        got = self.control.leader(holder)
+        return got is not None and time.monotonic() - got.arrival <= self.control.config.leader_stale_s
 
     @property
     def released(self) -> bool:

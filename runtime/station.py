@@ -186,7 +186,7 @@ class StationClient:
         for r in replies:
             if r.ok is not None:
                 return decode_json(ControlReply, r.ok.payload.to_bytes())
-            if r.err is not None:
+            if r.err is not None and r.replier_id is not None:  # no replier: zenoh's own timeout
                 why = r.err.payload.to_bytes().decode(errors="replace")
                 raise StationError(f"robot {robot} refused {verb}: {why}")
         raise StationError(f"no answer from robot {robot} to {verb} within {self.reply_timeout_s} s "

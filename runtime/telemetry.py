@@ -32,6 +32,7 @@ from vlaconf.runtime.assist import ConfidenceSource
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
 from vlaconf.runtime.fleet import ClaimArbiter
 from vlaconf.runtime.telemetry_codec import (
+    TOPICS,
     AlertMsg,
     ConfidenceMsg,
     EpisodeMsg,
@@ -48,8 +49,9 @@ from vlaconf.supervisor.handoff import Handoff, State
 from vlaconf.supervisor.trigger import Trigger
 
 log = logging.getLogger(__name__)
-# Per-cycle streams may drop under congestion (the next cycle replaces them); events must not.
-_STREAMS = {"state", "confidence"}
+# The state stream may drop under congestion (the next cycle replaces it); the confidence trace
+# and events must not (the publishing thread waits for them, never the loop).
+_STREAMS = {"state"}
 
 
 class TelemetryError(RuntimeError):
@@ -87,6 +89,8 @@ class RobotTelemetry:
         self._check_unique(unique_timeout_s)
         self._token = session.liveliness().declare_token(self.keys.topic("alive"))
         self._status = session.declare_queryable(self.keys.topic("status"), self._on_status)
+        for topic in (*TOPICS, "teleop/holder"):  # declared up front: routes exist before the first put
+            self._publisher(topic)
         self._thread = threading.Thread(target=self._drain, name=f"telemetry-{robot}", daemon=True)
         self._thread.start()
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import json
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -27,7 +28,14 @@ from vlaconf.runtime.station import StationClient, StationError
 from vlaconf.runtime.telemetry import RobotTelemetry
 from vlaconf.runtime.telemetry_codec import LEADER_V1, ControlReply, Keys, decode_json
 from vlaconf.teleop.leader import LeaderError, LeaderStaleError
-from vlaconf.tests.runtime.zenoh_net import Sessions, free_port, make_pki, non_loopback_ipv4, wait_for
+from vlaconf.tests.runtime.zenoh_net import (
+    Sessions,
+    free_port,
+    make_pki,
+    non_loopback_ipv4,
+    send_until,
+    wait_for,
+)
 
 Q = np.array([0.0, -0.4, 0.1, -2.0, 0.0, 1.6, 0.8])
 SPEC = EpisodeSpec(index=1, seed=0, task="t", instruction="i", start_pose=Q, time_limit_s=1.0)
@@ -97,10 +105,13 @@ def test_one_claim_wins_and_only_the_holder_drives(local: Local) -> None:
     lost = b.claim("fr3", alert.id)
     assert not lost.ok and lost.reason == "held by desk-a"
     assert a.claim("fr3", alert.id).reason == "already yours"  # a retry after a lost reply
+    assert not r.leader.claimed  # granted, but the supervisor engages only with a live stream
+    send_until(lambda: b.send_leader("fr3", Q + 0.3, 1.0), lambda: r.control.leader("desk-b") is not None,
+               "desk-b's reading")
+    assert not r.leader.claimed  # another station's stream does not count
+    send_until(lambda: a.send_leader("fr3", Q, 0.5), lambda: r.control.leader("desk-a") is not None,
+               "desk-a's reading")
     assert r.leader.claimed and not r.leader.released
-    a.send_leader("fr3", Q, 0.5)
-    b.send_leader("fr3", Q + 0.3, 1.0)
-    wait_for(lambda: r.control.counts().get("leader.received", 0) == 2, what="both leader readings")
     reading = r.leader.read()
     np.testing.assert_array_equal(reading.q, Q)  # desk-b's stream is never what the robot follows
     assert reading.gripper == 0.5
@@ -135,9 +146,9 @@ def test_unconfigured_stations_are_dropped_and_counted(local: Local) -> None:
         intruder.claim("fr3", alert.id)
     with pytest.raises(StationError, match="not configured"):
         intruder.estop("fr3")
-    for _ in range(3):
-        intruder.send_leader("fr3", Q, 0.0)
-    wait_for(lambda: r.control.counts().get("leader.unauthorised", 0) == 3, what="the intruder's readings")
+    send_until(lambda: intruder.send_leader("fr3", Q, 0.0),
+               lambda: r.control.counts().get("leader.unauthorised", 0) >= 3, "the intruder's readings")
+    assert r.control.leader("lab-guest") is None
     assert r.control.arbiter.holder is None and r.control.arbiter.estopped_by is None
     assert r.control.counts()["unauthorised"] == 2
     with pytest.raises(LeaderError):
@@ -168,13 +179,13 @@ def test_malformed_leader_readings_never_reach_the_supervisor(local: Local) -> N
     key = Keys("fr3").teleop("desk-a", "leader")
     bad = [b"", b"\x01" * 79, LEADER_V1.pack(1, 0, 1, 0, 0.0, *Q[:6], float("inf"), 0.0),
            LEADER_V1.pack(1, 0, 1, 1, 0.0, *Q, -0.5), LEADER_V1.pack(2, 0, 1, 2, 0.0, *Q, 0.5)]
-    for payload in bad:
-        a.session.put(key, payload)
-    wait_for(lambda: r.control.counts().get("leader.malformed", 0) == len(bad), what="every bad reading")
+    for i, payload in enumerate(bad):
+        send_until(lambda p=payload: a.session.put(key, p),  # type: ignore[misc]
+                   lambda i=i: r.control.counts().get("leader.malformed", 0) > i, f"bad reading {i}")
     with pytest.raises(LeaderError, match="has sent no leader reading"):
         r.leader.read()
-    a.send_leader("fr3", Q, 0.2)
-    wait_for(lambda: r.control.counts().get("leader.received", 0) == 1, what="the good reading")
+    send_until(lambda: a.send_leader("fr3", Q, 0.2), lambda: r.control.leader("desk-a") is not None,
+               "the good reading")
     assert r.leader.read().gripper == 0.2
 
 
@@ -184,8 +195,8 @@ def test_a_stale_leader_is_refused(pool: Sessions) -> None:
     a = station(pool, "desk-a", station_config(connect=[endpoint]))
     served(r)
     assert a.claim("fr3").ok  # control taken unasked
-    a.send_leader("fr3", Q, 0.0)
-    wait_for(lambda: r.control.counts().get("leader.received", 0) == 1, what="the reading")
+    send_until(lambda: a.send_leader("fr3", Q, 0.0), lambda: r.control.leader("desk-a") is not None,
+               "the reading")
     r.leader.read()
     wait_for(lambda: _stale(r), timeout_s=2.0, what="the reading to go stale")
 
@@ -264,12 +275,13 @@ def test_control_is_loopback_only_by_default(pool: Sessions) -> None:
         remote.claim("fr3", alert.id)
     with pytest.raises(StationError, match="no answer"):
         remote.estop("fr3")
-    remote.send_leader("fr3", Q, 0.0)
     assert near.claim("fr3", alert.id).ok  # the same verbs over lo
-    near.send_leader("fr3", Q, 0.0)
-    wait_for(lambda: r.control.counts().get("leader.received", 0) == 1, what="the local reading")
-    assert r.control.arbiter.estopped_by is None
-    assert r.control.counts() == {"claim.accepted": 1, "leader.received": 1}  # zenoh dropped the rest
+    for _ in range(5):
+        remote.send_leader("fr3", Q, 0.0)
+    send_until(lambda: near.send_leader("fr3", Q, 0.0), lambda: r.control.leader("desk-b") is not None,
+               "the local reading")
+    assert r.control.leader("desk-a") is None and r.control.arbiter.estopped_by is None
+    assert set(r.control.counts()) == {"claim.accepted", "leader.received"}  # zenoh dropped the rest
 
 
 @pytest.fixture(scope="module")
@@ -314,9 +326,9 @@ def test_reply_schema_is_what_stations_decode(local: Local) -> None:
 
 
 class RemoteOperator:
-    """A station thread standing in for a person at a leader arm: on an alert it claims, then
-    streams the follower's last measured pose (a leader held still) at 100 Hz until control
-    returns. It sees the robot only through telemetry."""
+    """A station thread standing in for a person at a leader arm, seeing the robot only through
+    telemetry: on an alert it claims; its leader follows the follower's measured pose until the
+    supervisor engages, then holds still; it streams at 200 Hz until control comes back."""
 
     def __init__(self, st: StationClient):
         self.st = st
@@ -326,24 +338,44 @@ class RemoteOperator:
         self._thread.start()
 
     def _run(self) -> None:
-        held: np.ndarray | None = None
-        while not self._stop.wait(0.01):
+        claimed, held = False, None
+        while not self._stop.wait(0.005):
             v = self.st.view("fr3")
             if v is None or v.state is None:
                 continue
-            if held is None and v.alert is not None:
+            sup = None if v.supervisor is None else v.supervisor.state
+            if not claimed and v.alert is not None:
                 reply = self.st.claim("fr3", v.alert.id)
                 self.replies.append(reply)
-                if reply.ok:
-                    held = v.state.q.copy()
-            elif held is not None and v.holder is not None and v.holder.holder is None:
-                held = None  # control came back
-            if held is not None:
-                self.st.send_leader("fr3", held, float(v.state.gripper_command))
+                claimed = reply.ok
+            if not claimed:
+                continue
+            if held is None and sup in ("engaging", "teleop"):
+                held = v.state.q.copy()
+            self.st.send_leader("fr3", v.state.q if held is None else held, float(v.state.gripper_command))
+            if held is not None and sup == "autonomous":
+                claimed, held = False, None  # handed back
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2)
+
+
+class WallPace:
+    """Test sink: sleeps a little each step, so the lockstep sim does not run hundreds of steps
+    ahead of a thread that acts on the wall clock (as a person at a station does)."""
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+
+    def start_episode(self, spec: EpisodeSpec) -> None:
+        return None
+
+    def step(self, record: object) -> None:
+        time.sleep(self.seconds)
+
+    def end_episode(self, result: EpisodeResult) -> None:
+        return None
 
 
 @pytest.mark.slow
@@ -365,7 +397,11 @@ def test_assisted_sim_episode_with_a_remote_operator(pool: Sessions) -> None:
     served(r)
     desc, task, loop_cfg = load_robot("fr3"), load_task("cup_on_table"), LoopConfig()
     stack = build_sim_stack(desc, task, loop_cfg, realtime=False)
-    cfg = load_supervisor_config()
+    base = load_supervisor_config()
+    # The alert waits for the operator (no timeout, no session budget): the claim's timing is the
+    # wall clock's, the sim's is not.
+    cfg = base.model_copy(update={"handoff": base.handoff.model_copy(update={"alert_timeout_s": 1e3}),
+                                  "trigger": base.trigger.model_copy(update={"session_help_budget": 1.0})})
     safety = SafetyFilter(desc, cfg.safety, period_s=loop_cfg.period)
     conf = TappedConfidence(ScheduledConfidence.parse("40-45"))
     assist = AssistHook(cfg, desc.limits, r.leader, conf, period_s=loop_cfg.period, safety=safety)
@@ -374,7 +410,7 @@ def test_assisted_sim_episode_with_a_remote_operator(pool: Sessions) -> None:
     sink = TelemetrySink(r.tel, supervisor=assist, confidence=conf)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
                        policy=build_policy("scripted", stack, desc), clock=stack.clock, env=stack.env,
-                       config=loop_cfg, hooks=hooks, sinks=[sink])
+                       config=loop_cfg, hooks=hooks, sinks=[sink, WallPace(0.003)])
     spec = EpisodeSpec(index=0, seed=0, task=task.name, instruction=task.instruction_for(0),
                        start_pose=desc.home, time_limit_s=task.time_limit_s)
     try:

@@ -24,7 +24,7 @@ from vlaconf.runtime.fleet import (
 from vlaconf.runtime.station import StationClient, StationError
 from vlaconf.runtime.telemetry import RobotTelemetry, TelemetryError
 from vlaconf.runtime.telemetry_codec import AlertMsg, ControlReply, Keys
-from vlaconf.tests.runtime.zenoh_net import Sessions, free_port, make_pki, wait_for
+from vlaconf.tests.runtime.zenoh_net import Sessions, free_port, make_pki, send_until, wait_for
 
 ROBOTS = ("fr3-left", "fr3-right")
 STATIONS = ("desk-1", "desk-2", "desk-3", "desk-4")
@@ -131,9 +131,9 @@ def test_stations_discover_and_watch_every_robot(fleet: Fleet) -> None:
     st = fleet.stations["desk-1"]
     assert {s.robot for s in st.discover()} == set(ROBOTS)
     assert fleet.stations["desk-2"].claim(ROBOTS[1]).ok
-    fleet.stations["desk-2"].send_leader(ROBOTS[1], np.zeros(7), 0.0)
     r = fleet.robots[ROBOTS[1]]
-    wait_for(lambda: r.control.counts().get("leader.received", 0) >= 1, what="the leader through the router")
+    send_until(lambda: fleet.stations["desk-2"].send_leader(ROBOTS[1], np.zeros(7), 0.0),
+               lambda: r.control.leader("desk-2") is not None, "the leader through the router")
     assert r.leader.read().gripper == 0.0
     wait_for(lambda: (v := st.view(ROBOTS[1])) is not None and v.holder is not None
              and v.holder.holder == "desk-2", what="the holder seen by another station")
@@ -202,10 +202,10 @@ def test_router_acl_binds_each_station_to_its_own_keys(tls_fleet: TlsFleet) -> N
     a.session.put(Keys("r1").teleop("desk-b", "leader"), b"\x01" * 80)
     assert a.claim("r1", alert.id).ok
     assert b.claim("r2").ok  # desk-b may control every robot
-    b.send_leader("r2", np.zeros(7), 1.0)
-    wait_for(lambda: robots["r2"].control.counts().get("leader.received", 0) == 1, what="desk-b's reading")
+    send_until(lambda: b.send_leader("r2", np.zeros(7), 1.0),
+               lambda: robots["r2"].control.leader("desk-b") is not None, "desk-b's reading")
     assert robots["r1"].control.counts() == {"claim.accepted": 1}  # the forged reading never arrived
-    assert robots["r2"].control.counts() == {"claim.accepted": 1, "leader.received": 1}
+    assert set(robots["r2"].control.counts()) == {"claim.accepted", "leader.received"}
     for r in robots.values():
         r.leader.notify("engaging", 6)
         r.leader.notify("autonomous", 7)

@@ -190,9 +190,11 @@ def test_sink_publishes_state_confidence_supervisor_alerts_and_episodes(net: tup
                            wall_duration_s=0.8, reason="time_limit", notes={"safety_counts": {"jump": 1}})
     sink.end_episode(result)
     assert tel.flush()
-    # Events go at a higher zenoh priority than the state stream: the end may overtake step 11.
+    # Priorities and callback threads reorder messages across keys: wait for everything checked.
     wait_for(lambda: (v := st.view("fr3")) is not None and v.episode is not None and v.episode.kind == "end"
-             and v.state is not None and v.state.step == 11, what="the episode end and the last state")
+             and v.state is not None and v.state.step == 11 and len(v.confidence) == 3
+             and v.supervisor is not None and v.supervisor.state == "autonomous" and v.alert is None,
+             what="the episode end, the last state, the confidence trace and the alert cleared")
     v = st.view("fr3")
     assert v is not None and v.state is not None and v.supervisor is not None
     assert v.state.step == 11 and v.state.episode == 2
@@ -211,7 +213,9 @@ def test_sink_publishes_state_confidence_supervisor_alerts_and_episodes(net: tup
     assert len(sink.publish_us) == 12 and tel.errors == 0
 
 
-def test_state_arrives_once_per_step_in_order(net: tuple[Sessions, str]) -> None:
+def test_state_arrives_in_order_without_duplicates(net: tuple[Sessions, str]) -> None:
+    """The state stream drops under congestion by design (zenoh DROP waits at most 1 ms for its
+    queue); what arrives is in step order, once, and on an idle loopback nearly all of it."""
     pool, endpoint = net
     tel = robot_side(pool, endpoint)
     got: list[int] = []
@@ -225,10 +229,15 @@ def test_state_arrives_once_per_step_in_order(net: tuple[Sessions, str]) -> None
         sink.step(StepRecord(step=step, t=0.0, obs=obs_at(step), action=np.zeros(8),
                              command=Command(q=Q, gripper=0.0, source="policy"), starved=False, cycle_ms=0.5,
                              success=False))
-        time.sleep(0.002)  # 500 Hz, 33 times the control rate: the stream may drop only under congestion
+        time.sleep(0.002)  # 500 Hz, 33 times the control rate
     tel.flush()
-    wait_for(lambda: len(got) == 200, what="200 state samples")
-    assert got == list(range(200))
+    seen = -1
+    while len(got) != seen:  # until nothing more arrives for 0.3 s
+        seen = len(got)
+        time.sleep(0.3)
+    assert got == sorted(set(got)), "reordered or duplicated"
+    assert len(got) >= 180, f"only {len(got)} of 200 arrived: {sorted(set(range(200)) - set(got))}"
+    assert tel.dropped == 0 and tel.errors == 0
 
 
 def test_status_answers_late_joiners(net: tuple[Sessions, str]) -> None:
@@ -316,7 +325,8 @@ def test_assisted_sim_episode_is_published(net: tuple[Sessions, str]) -> None:
         stack.close()
     tel.flush()
     wait_for(lambda: (v := st.view("fr3")) is not None and v.episode is not None and v.episode.kind == "end"
-             and v.state is not None and v.state.step == result.steps, what="the episode end and last state")
+             and v.state is not None and v.state.step == result.steps and len(v.confidence) == 6,
+             what="the episode end, the last state and the confidence trace")
     v = st.view("fr3")
     assert v is not None and v.state is not None and v.episode is not None
     assert [c.step for c in v.confidence] == list(range(40, 46))

@@ -35,13 +35,30 @@ def non_loopback_ipv4() -> str | None:
     return None if addr.startswith("127.") else addr
 
 
-def wait_for(cond: Callable[[], bool], timeout_s: float = 10.0, what: str = "condition") -> None:
+def wait_for(cond: Callable[[], bool], timeout_s: float = 10.0, what: str = "condition",
+             on_fail: Callable[[], str] | None = None) -> None:
     """Poll `cond`; generous by default: the CI machine is shared, and only a failure waits it out."""
     deadline = time.monotonic() + timeout_s
     while not cond():
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+            more = "" if on_fail is None else f": {on_fail()}"
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}{more}")
         time.sleep(0.005)
+
+
+def send_until(send: Callable[[], object], cond: Callable[[], bool], what: str,
+               timeout_s: float = 10.0) -> None:
+    """Send, and send again every 20 ms until `cond` holds: leader readings travel with DROP
+    congestion control, so a loaded machine may lose one; the tests check what arrives."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        send()
+        for _ in range(4):
+            if cond():
+                return
+            time.sleep(0.005)
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s sending {what}")
 
 
 class Sessions:
