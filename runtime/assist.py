@@ -124,6 +124,36 @@ class ScheduledConfidence:
         return self.p_low if any(a <= obs.step <= b for a, b in self.windows) else None
 
 
+class TappedConfidence:
+    """A `ConfidenceSource` wrapper that remembers each step's reading for telemetry.
+
+    `AssistHook` reads confidence once per step before the loop's sinks run, so a sink
+    asking `reading_at(step)` for the current step gets that step's reading (None when
+    the step had none, or for any other step).
+    """
+
+    def __init__(self, inner: ConfidenceSource):
+        self.inner = inner
+        self.name = inner.name
+        self._last: tuple[int, float] | None = None
+
+    def reset(self) -> None:
+        self._last = None
+        self.inner.reset()
+
+    def on_chunk(self, output: PolicyOutput) -> None:
+        self.inner.on_chunk(output)
+
+    def reading(self, obs: Observation) -> float | None:
+        p = self.inner.reading(obs)
+        self._last = None if p is None else (obs.step, float(p))
+        return p
+
+    def reading_at(self, step: int) -> float | None:
+        last = self._last
+        return last[1] if last is not None and last[0] == step else None
+
+
 @dataclasses.dataclass
 class _Cmd:
     """The last commanded target and its derivatives [rad, rad/s, rad/s^2]."""

@@ -23,7 +23,7 @@ from vlaconf.drivers.description import RobotDescription, load_robot
 from vlaconf.policies.base import Policy
 from vlaconf.policies.experts import build_expert
 from vlaconf.policies.vla_checkpoint import VLACheckpointError
-from vlaconf.runtime.assist import AssistHook, ConfidenceSource
+from vlaconf.runtime.assist import AssistHook, ConfidenceSource, TappedConfidence
 from vlaconf.runtime.config import LoopConfig, load_loop_config
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepSink
 from vlaconf.runtime.loop import ControlLoop
@@ -42,7 +42,6 @@ from vlaconf.sim.task_config import BaseTaskConfig, load_task
 
 if TYPE_CHECKING:
     from vlaconf.runtime.hw_stack import HwStack
-    from vlaconf.runtime.ros_status import TappedConfidence
 
 
 def parser() -> argparse.ArgumentParser:
@@ -241,7 +240,7 @@ def _sinks(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConf
 
             feed = StatusFeed(
                 state_at=None if assist_hook is None else assist_hook.state_at,
-                confidence_at=None if tapped is None else tapped.at,
+                confidence_at=None if tapped is None else tapped.reading_at,
                 tau=None if assist_hook is None else assist_hook.trigger.tau,
                 source=None if tapped is None else tapped.name)
             sinks.append(RosBridge(load_ros_config(args.ros_config), robot, feed))
@@ -279,7 +278,6 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
         assist = _assist(args, stack, robot)
         tapped = None
         if assist is not None and args.ros:
-            from vlaconf.runtime.ros_status import TappedConfidence
 
             tapped = TappedConfidence(assist.source)  # telemetry reads each step's reading
             assist = AssistSpec(leader=assist.leader, source=tapped)

@@ -17,13 +17,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 from vlaconf.supervisor.handoff import State
-
-if TYPE_CHECKING:  # the assist hook pulls in the estimator (torch); the MCAP export needs none of it
-    from vlaconf.policies.base import Observation, PolicyOutput
-    from vlaconf.runtime.assist import ConfidenceSource
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR", STALE: "STALE"}
@@ -137,42 +132,13 @@ def step_statuses(s: StepStatus) -> tuple[Status, ...]:
     return supervisor_status(s), confidence_status(s)
 
 
-class TappedConfidence:
-    """A `ConfidenceSource` wrapper that keeps the latest reading for telemetry.
-
-    `AssistHook` reads confidence once per step before the loop's sinks run, so a
-    sink asking `at(step)` for the current step gets that step's reading.
-    """
-
-    def __init__(self, inner: ConfidenceSource):
-        self.inner = inner
-        self.name = inner.name
-        self._last: tuple[int, float | None] | None = None
-
-    def reset(self) -> None:
-        self._last = None
-        self.inner.reset()
-
-    def on_chunk(self, output: PolicyOutput) -> None:
-        self.inner.on_chunk(output)
-
-    def reading(self, obs: Observation) -> float | None:
-        p = self.inner.reading(obs)
-        self._last = (obs.step, p)
-        return p
-
-    def at(self, step: int) -> float | None:
-        """The reading of control step `step`, None when that step had none (or is not the latest)."""
-        return self._last[1] if self._last is not None and self._last[0] == step else None
-
-
 @dataclass(frozen=True, kw_only=True)
 class StatusFeed:
     """Where per-step supervisor state and confidence come from (read on the control thread).
 
     state_at: step -> handoff state name (`AssistHook.state_at`); confidence_at: step ->
-    p_success (`TappedConfidence.at`); tau: the trigger's threshold; source: the confidence
-    source's name ("vlaconf", "schedule").
+    p_success (`TappedConfidence.reading_at`, runtime/assist.py); tau: the trigger's
+    threshold; source: the confidence source's name ("vlaconf", "schedule").
     """
 
     state_at: Callable[[int], str | None] | None = None

@@ -27,8 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 import zenoh
 
-from vlaconf.policies.base import Observation, PolicyOutput
-from vlaconf.runtime.assist import ConfidenceSource
+from vlaconf.runtime.assist import TappedConfidence
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
 from vlaconf.runtime.fleet import ClaimArbiter
 from vlaconf.runtime.telemetry_codec import (
@@ -199,31 +198,6 @@ class RobotTelemetry:
         for obj in (self._status, self._token, *self._pubs.values()):
             obj.undeclare()
         self._pubs.clear()
-
-
-class TappedConfidence:
-    """A `ConfidenceSource` wrapper that remembers each step's reading for telemetry."""
-
-    def __init__(self, inner: ConfidenceSource):
-        self.inner = inner
-        self.name = inner.name
-        self._last: tuple[int, float] | None = None
-
-    def reset(self) -> None:
-        self._last = None
-        self.inner.reset()
-
-    def on_chunk(self, output: PolicyOutput) -> None:
-        self.inner.on_chunk(output)
-
-    def reading(self, obs: Observation) -> float | None:
-        p = self.inner.reading(obs)
-        self._last = None if p is None else (obs.step, float(p))
-        return p
-
-    def reading_at(self, step: int) -> float | None:
-        last = self._last
-        return last[1] if last is not None and last[0] == step else None
 
 
 class SupervisorProbe(Protocol):

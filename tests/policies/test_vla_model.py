@@ -107,7 +107,8 @@ def test_sampling_is_deterministic_with_a_seeded_generator() -> None:
     assert not torch.allclose(a, c)
 
 
-@pytest.mark.parametrize("bad", [{"image_size": 20}, {"patch": 4}, {"stem_channels": (8, 8, 16)}, {"tap_layer": 3}, {"d_model": 31}])
+@pytest.mark.parametrize("bad", [{"image_size": 20}, {"patch": 4}, {"stem_channels": (8, 8, 16)},
+                                 {"tap_layer": 3}, {"d_model": 31}])
 def test_config_rejects_bad_shapes(bad: dict[str, int]) -> None:
     with pytest.raises(ValueError):
         VLAConfig(**{**TINY.to_json(), "stem_channels": (8, 16), **bad})

@@ -303,10 +303,9 @@ def test_assisted_episode_publishes_every_handoff_state(robot: RobotDescription)
     import asyncio
 
     from vlaconf.policies.experts import build_expert
-    from vlaconf.runtime.assist import AssistHook, ScheduledConfidence
+    from vlaconf.runtime.assist import AssistHook, ScheduledConfidence, TappedConfidence
     from vlaconf.runtime.config import LoopConfig
     from vlaconf.runtime.loop import ControlLoop
-    from vlaconf.runtime.ros_status import TappedConfidence
     from vlaconf.runtime.sim_stack import build_policy, build_sim_stack
     from vlaconf.sim.task_config import load_task
     from vlaconf.supervisor.config import load_supervisor_config
@@ -320,7 +319,7 @@ def test_assisted_episode_publishes_every_handoff_state(robot: RobotDescription)
     tapped = TappedConfidence(ScheduledConfidence.parse("40-45"))
     safety = SafetyFilter(robot, sup.safety, period_s=loop_cfg.period)
     assist = AssistHook(sup, robot.limits, leader, tapped, period_s=loop_cfg.period, safety=safety)
-    feed = StatusFeed(state_at=assist.state_at, confidence_at=tapped.at, tau=assist.trigger.tau,
+    feed = StatusFeed(state_at=assist.state_at, confidence_at=tapped.reading_at, tau=assist.trigger.tau,
                       source=tapped.name)
     bridge = RosBridge(RosBridgeConfig(domain_id=DOMAIN, camera=None, diagnostics_hz=0.01), robot, feed)
     listener, last = Listener(bridge.topics.namespace, camera=None), Last()

@@ -6,14 +6,13 @@ import numpy as np
 import pytest
 
 from vlaconf.policies.base import Observation
-from vlaconf.runtime.assist import ScheduledConfidence
+from vlaconf.runtime.assist import ScheduledConfidence, TappedConfidence
 from vlaconf.runtime.ros_status import (
     ERROR,
     OK,
     STALE,
     WARN,
     StepStatus,
-    TappedConfidence,
     Topics,
     confidence_status,
     supervisor_status,
@@ -77,7 +76,7 @@ def test_tapped_confidence_keeps_only_the_current_step() -> None:
         return Observation(q=np.zeros(7), dq=np.zeros(7), gripper_width=0.0, gripper_command=0.0,
                            instruction="", step=step, timestamp=step / 15)
 
-    assert tapped.reading(obs(3)) == 0.1 and tapped.at(3) == 0.1 and tapped.at(2) is None
-    assert tapped.reading(obs(5)) is None and tapped.at(5) is None and tapped.at(3) is None
+    assert tapped.reading(obs(3)) == 0.1 and tapped.reading_at(3) == 0.1 and tapped.reading_at(2) is None
+    assert tapped.reading(obs(5)) is None and tapped.reading_at(5) is None and tapped.reading_at(3) is None
     tapped.reset()
-    assert tapped.at(5) is None
+    assert tapped.reading_at(5) is None
