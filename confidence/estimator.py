@@ -1,8 +1,13 @@
-"""The online estimator: `reset()` at episode start, `update(tap, proprio, step)` per step.
+"""The online estimator: `reset()` at episode start, `update(features, proprio, step)` per step.
 
-Each update pools the tap's token states (masked mean), scores the step with the
+The work is split by how often its input changes. The policy's `FeatureTap` changes once
+per action chunk: `prepare(tap)` pools its token states (masked mean) and computes the
+one term of the network that depends only on them (see `fast.py`), giving an immutable
+`PreparedTap`; call it on the inference thread, off the control loop. Proprio and the
+step index change every step: `update(prepared, proprio, step)` runs the rest of the
 numpy fast path, pushes s_k into the running mean / max and maps the configured
 aggregate through the stored Platt calibration. O(1) per step, batch 1, one core.
+`update(tap, ...)` with a raw tap prepares it on the spot and gives the same bits.
 """
 
 from __future__ import annotations
@@ -79,17 +84,49 @@ def pool(states: F32 | None, mask: npt.NDArray[np.bool_] | None, dim: int, name:
     return out
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class PreparedTap:
+    """One `FeatureTap` after `Estimator.prepare`: all of the estimator's work that depends
+    only on the policy's features, done once per action chunk.
+
+    pooled: (D_v + D_l,) float32, the masked-mean-pooled [h^v; h^l] (raw, not normalised).
+    mix_vl: (nb * mix_hidden,) float32, W_vl @ norm([h^v; h^l]) + b of M_mix's first layer,
+    the trained head's block then (with the prior) the prior's.
+
+    Immutable, so safe to hand between threads: the dataclass is frozen, both arrays are
+    read-only views of one fresh array (their writeable flag cannot be set again), and
+    it keeps no reference to the tap's arrays, so a policy that reuses its buffers for the
+    next forward pass cannot change it. Make it on the inference thread, right after the
+    forward pass, and hand it to the control thread with the chunk (through the
+    inference future, or one attribute assignment); no lock is needed, and `prepare`
+    touches none of the estimator's per-step buffers. It holds nothing of the episode (no
+    step, no prefix): drop it at episode end like the tap it came from. It is valid only
+    for the estimator that made it (`update` refuses another's: its weights may differ).
+    """
+
+    pooled: F32
+    mix_vl: F32
+    owner: FastScorer
+
+
 class Estimator:
-    """VLAConf task-success confidence for one running episode."""
+    """VLAConf task-success confidence for one running episode.
+
+    Threads: `prepare` may run on any thread at any time (it reads only read-only
+    weights); `reset` and `update` belong to one thread, the control loop's.
+    """
 
     def __init__(self, checkpoint: Checkpoint) -> None:
         self.checkpoint = checkpoint
         cfg = checkpoint.net.cfg
         self.cfg = cfg
         self._fast = FastScorer(checkpoint.net)
-        self._visual_in, self._language_in = self._fast.visual_in, self._fast.language_in
+        # scratch for `update` on a raw tap (control thread only): [h^v; h^l; 1], mix_vl
+        self._vl_aug = np.ones(self._fast.vl_dim + 1, np.float32)
+        self._mix = np.empty(self._fast.mix_width, np.float32)
         self._agg = PrefixAggregator()
         self._last_step = 0
+        self._proprio_shape = (cfg.proprio_dim,)
         cal = checkpoint.calibration
         self._online = cal.online
         self._pre = cal.pre
@@ -105,24 +142,55 @@ class Estimator:
         self._agg.reset()
         self._last_step = 0
 
-    def update(self, tap: FeatureTap, proprio: npt.ArrayLike, step: int) -> ConfidenceReading:
+    def _pool(self, tap: FeatureTap, vl_aug: F32) -> None:
+        """Pool the tap's streams into vl_aug = [h^v; h^l; 1]."""
+        dv = self.cfg.visual_dim
+        pool_into(vl_aug[:dv], tap.visual, tap.visual_mask, "visual")
+        pool_into(vl_aug[dv:-1], tap.language, tap.language_mask, "language")
+
+    def prepare(self, tap: FeatureTap) -> PreparedTap:
+        """The per-chunk part of the work on `tap` (pooling and the features' term of the
+        network), for `update`. Safe on any thread, also while `update` runs on another:
+        run it on the inference thread when the chunk is made (about 10-20 us on one core at
+        the built-in VLA's sizes; see docs/confidence.md). Raises ValueError naming the
+        stream on a width mismatch or a missing stream."""
+        n = self._fast.vl_dim + 1
+        buf = np.ones(n + self._fast.mix_width, np.float32)  # [h^v; h^l; 1 | mix_vl]
+        vl_aug, mix = buf[:n], buf[n:]
+        self._pool(tap, vl_aug)
+        self._fast.mix_vl(vl_aug, mix)
+        # The fields are views of `buf` taken after it is made read-only: such a view cannot
+        # be made writeable (views taken before would stay writeable).
+        buf.flags.writeable = False
+        return PreparedTap(pooled=buf[: n - 1], mix_vl=buf[n:], owner=self._fast)
+
+    def update(
+        self, features: PreparedTap | FeatureTap, proprio: npt.ArrayLike, step: int
+    ) -> ConfidenceReading:
         """Score control step `step` (1-based, strictly increasing within an episode).
 
-        tap: this step's frozen VLA features; proprio: (D_p,) proprioceptive state.
+        features: the newest chunk's `prepare(tap)` (the fast way), or the raw tap itself
+        (prepared here, the same bits); proprio: (D_p,) proprioceptive state. Raises
+        ValueError, with the state unchanged, on a step out of order, a wrong proprio
+        shape, a bad tap or another estimator's PreparedTap.
         """
         if step <= self._last_step:
             raise ValueError(
                 f"step {step} does not follow step {self._last_step}; call reset() first"
             )
-        cfg = self.cfg
-        x = np.asarray(proprio, dtype=np.float32)
-        if x.shape != (cfg.proprio_dim,):
-            raise ValueError(
-                f"proprio has shape {x.shape}, the estimator expects ({cfg.proprio_dim},)"
-            )
-        pool_into(self._visual_in, tap.visual, tap.visual_mask, "visual")
-        pool_into(self._language_in, tap.language, tap.language_mask, "language")
-        s = self._fast.score_buffered(x, step)
+        # (np.shape costs ~0.2 us on an ndarray, .shape ~0.05: this runs every step)
+        shape = proprio.shape if type(proprio) is np.ndarray else np.shape(proprio)
+        if shape != self._proprio_shape:
+            raise ValueError(f"proprio has shape {shape}, the estimator expects {self._proprio_shape}")
+        if isinstance(features, PreparedTap):
+            if features.owner is not self._fast:
+                raise ValueError("PreparedTap was made by another Estimator; prepare it with this one")
+            mix = features.mix_vl
+        else:
+            self._pool(features, self._vl_aug)
+            mix = self._fast.mix_vl(self._vl_aug, self._mix)
+        v = self._fast.coin_prepared(mix, proprio, step)
+        s = float(np.dot(v, v))
         first = self._agg.count == 0
         u_mean, u_max = self._agg.push(s)
         self._last_step = step

@@ -69,3 +69,46 @@ def test_step_conditioning_changes_the_score() -> None:
     vl, x = np.ones(12, np.float32), np.ones(8, np.float32)
     assert fast.score(vl, x, 1) != pytest.approx(fast.score(vl, x, 200), rel=1e-3)
     assert fast.score(vl, x, 256) == fast.score(vl, x, 999)  # clip(k-1, 0, K-1)
+
+
+@pytest.mark.parametrize("kw", [{}, {"use_step": False}, {"use_prior": False}])
+def test_mix_vl_reads_only_read_only_weights(kw: dict[str, object]) -> None:
+    """What `Estimator.prepare` runs on the inference thread touches nothing the per-step path writes."""
+    cfg = HeadConfig(visual_dim=24, language_dim=12, proprio_dim=8, **kw)  # type: ignore[arg-type]
+    fast = FastScorer(_net(cfg))
+    arrays = {k: v for k, v in vars(fast).items() if isinstance(v, np.ndarray)}
+    weights = {k: v for k, v in arrays.items() if not k.startswith("_")}
+    assert {"s1_wt", "vl_wt", "mx_wt", "pm_wt", "c1_wt", "c2_wt"} <= set(weights)
+    for name, w in weights.items():
+        assert not w.flags.writeable, name
+    for row in fast._rows:
+        assert not any(t.flags.writeable for t in row)
+    r = np.random.default_rng(1)
+    aug = np.ones(fast.vl_dim + 1, np.float32)
+    aug[:-1] = r.standard_normal(fast.vl_dim)
+    fast.coin_prepared(fast.mix_vl(aug), r.standard_normal(8), 7)  # fill the buffers
+    before = {k: v.copy() for k, v in arrays.items()}
+    out = np.empty(fast.mix_width, np.float32)
+    fresh = fast.mix_vl(aug)
+    fast.mix_vl(aug, out)
+    np.testing.assert_array_equal(fresh, out)  # the same bits into a given or a fresh array
+    for k, v in arrays.items():
+        np.testing.assert_array_equal(v, before[k], err_msg=k)
+
+
+def test_split_first_layer_equals_the_torch_mix_layer() -> None:
+    """mix_vl + the per-step part is M_mix's first layer (pre-ReLU) of both branches."""
+    cfg = HeadConfig(visual_dim=24, language_dim=12, proprio_dim=8)
+    net = _net(cfg)
+    fast = FastScorer(net)
+    r = np.random.default_rng(2)
+    vis, lang, prop = (torch.from_numpy(r.standard_normal((1, n)).astype(np.float32))
+                       for n in (24, 12, 8))
+    with torch.no_grad():
+        x = net.normalise(vis, lang, prop)
+        want = [br.mix[0](torch.cat([x[:, :36], br.state(x[:, 36:])], 1))[0].numpy()
+                for br in (net.head, net.prior)]
+    aug = np.ones(37, np.float32)
+    aug[:-1] = torch.cat([vis, lang], 1)[0].numpy()
+    fast.coin_prepared(fast.mix_vl(aug), prop[0].numpy(), 1)
+    np.testing.assert_allclose(fast._mx, np.concatenate(want), rtol=1e-5, atol=1e-5)
