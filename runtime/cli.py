@@ -24,6 +24,7 @@ from vlaconf.policies.base import Policy
 from vlaconf.policies.experts import build_expert
 from vlaconf.policies.vla_checkpoint import VLACheckpointError
 from vlaconf.runtime.assist import AssistHook, ConfidenceSource, TappedConfidence
+from vlaconf.runtime.cli_telemetry import TelemetryStack, add_arguments, open_telemetry, validate
 from vlaconf.runtime.config import LoopConfig, load_loop_config
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepSink
 from vlaconf.runtime.loop import ControlLoop
@@ -39,9 +40,12 @@ from vlaconf.runtime.sim_stack import (
 )
 from vlaconf.runtime.timing import CycleStats
 from vlaconf.sim.task_config import BaseTaskConfig, load_task
+from vlaconf.supervisor.config import load_supervisor_config
 
 if TYPE_CHECKING:
+    from vlaconf.runtime.control_plane import ControlPlane
     from vlaconf.runtime.hw_stack import HwStack
+    from vlaconf.runtime.operator import OperatorLabeller
 
 
 def parser() -> argparse.ArgumentParser:
@@ -91,7 +95,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--assist", action="store_true",
                    help="confidence-triggered teleop handoff: when confidence falls below tau "
                         "the leader takes over for at most K chunks (docs/teleop.md)")
-    p.add_argument("--leader", default="sim", choices=("sim", "gello"),
+    p.add_argument("--leader", default="sim", choices=("sim", "gello", "remote"),
                    help="with --assist: the simulated teleoperator (default) or a GELLO arm")
     p.add_argument("--leader-port", default=None, help="GELLO serial port (with --leader gello)")
     p.add_argument("--gello-calibration", type=Path, default=None,
@@ -123,6 +127,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, default=None, metavar="FILE",
                    help="also write the per-episode results and the summary as JSON")
     p.add_argument("-v", "--verbose", action="store_true", help="log warnings and details")
+    add_arguments(p)
     return p
 
 
@@ -189,8 +194,8 @@ def _build(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConf
         raise
 
 
-def _assist(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDescription
-            ) -> AssistSpec | None:
+def _assist(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDescription,
+            control: ControlPlane | None = None) -> AssistSpec | None:
     if not args.assist:
         return None
     from vlaconf.runtime.assist import ScheduledConfidence
@@ -211,6 +216,11 @@ def _assist(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDes
         source = EstimatorConfidence(est)
     else:
         source = ScheduledConfidence.parse(args.trigger_script)
+    if args.leader == "remote":
+        from vlaconf.runtime.control_plane import RemoteLeader
+
+        assert control is not None  # main() checked --telemetry
+        return AssistSpec(leader=RemoteLeader(control), source=source)
     if args.leader == "gello":
         from vlaconf.teleop.gello import GelloBus, GelloCalibration, GelloLeader
 
@@ -228,9 +238,9 @@ class _Sink(StepSink, Protocol):
 
 def _sinks(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConfig,
            stack: SimStack | HwStack, loop_cfg: LoopConfig, assist_hook: AssistHook | None,
-           tapped: TappedConfidence | None) -> list[_Sink]:
+           tapped: TappedConfidence | None, tel: TelemetryStack | None = None) -> list[_Sink]:
     """Per-step sinks: the ROS 2 bridge first (its notes then reach the recording), then the
-    recorder. A sink that cannot start closes the ones already open."""
+    recorder, then zenoh telemetry. A sink that cannot start closes the ones already open."""
     sinks: list[_Sink] = []
     try:
         if args.ros:
@@ -253,6 +263,10 @@ def _sinks(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConf
             sinks.append(EpisodeRecorder.open(
                 args.record, cameras=cams, loop=loop_cfg, robot=robot.name,
                 supervisor_state=None if assist_hook is None else assist_hook.state_at))
+        if tel is not None:
+            from vlaconf.runtime.telemetry import TelemetrySink
+
+            sinks.append(TelemetrySink(tel.telemetry, supervisor=assist_hook, confidence=tapped))
     except BaseException:
         for sink in sinks:
             sink.close()
@@ -260,66 +274,94 @@ def _sinks(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConf
     return sinks
 
 
+def _judged(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDescription,
+            policy: Policy) -> Policy:
+    """With --expert-trigger, the policy run beside the scripted expert (sim only)."""
+    if args.expert_trigger is None:
+        return policy
+    if not isinstance(stack, SimStack):
+        raise ConfigError("--expert-trigger", args.expert_trigger,
+                          "the expert judge reads simulator state: needs --robot sim")
+    from vlaconf.runtime.dagger import JudgedPolicy
+
+    return JudgedPolicy(policy, build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame))
+
+
 async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]:
     robot = load_robot(args.robot_config)
     task = load_task(args.task, args.suite)
     loop_cfg = load_loop_config(args.loop_config)
     stack, policy = _build(args, robot, task, loop_cfg)
-    if args.expert_trigger is not None:
-        if not isinstance(stack, SimStack):
-            stack.close()
-            raise ConfigError("--expert-trigger", args.expert_trigger,
-                              "the expert judge reads simulator state: needs --robot sim")
-        from vlaconf.runtime.dagger import JudgedPolicy
-
-        policy = JudgedPolicy(policy, build_expert(stack.world, robot.build_pinocchio(),
-                                                   robot.tcp_frame))
+    tel: TelemetryStack | None = None
+    sinks: list[_Sink] = []
     try:
-        assist = _assist(args, stack, robot)
+        policy = _judged(args, stack, robot, policy)
+        if args.telemetry:
+            sup = load_supervisor_config(args.supervisor_config)
+            tel = open_telemetry(args, robot.name, sup.handoff.leader_stale_s)
+        control = None if tel is None else tel.control
+        assist = _assist(args, stack, robot, control)
         tapped = None
-        if assist is not None and args.ros:
-
+        if assist is not None and (args.ros or args.telemetry):
             tapped = TappedConfidence(assist.source)  # telemetry reads each step's reading
             assist = AssistSpec(leader=assist.leader, source=tapped)
         hooks = build_hooks(robot, loop_cfg, args.supervisor_config, assist)
+        assist_hook = next((h for h in hooks if isinstance(h, AssistHook)), None)
         labeller = None
         if args.collect:
             from vlaconf.runtime.operator import OperatorLabeller
 
             labeller = OperatorLabeller()
             hooks.insert(0, labeller)  # the safety filter stays last
-        assist_hook = next((h for h in hooks if isinstance(h, AssistHook)), None)
-        sinks = _sinks(args, robot, task, stack, loop_cfg, assist_hook, tapped)
+        if control is not None:
+            from vlaconf.runtime.control_plane import ControlPlaneHook
+
+            estop = None if assist_hook is None else assist_hook.request_estop
+            hooks.insert(len(hooks) - 1, ControlPlaneHook(control, estop))
+        sinks = _sinks(args, robot, task, stack, loop_cfg, assist_hook, tapped, tel)
     except BaseException:
-        stack.close()
+        for part in (*sinks, *([tel] if tel else []), stack):
+            part.close()
         raise
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
                        clock=stack.clock, env=stack.env, config=loop_cfg, sinks=sinks,
                        hooks=hooks, record_images=args.record is not None or args.ros)
-    results: list[EpisodeResult] = []
     try:
-        for i in range(args.episodes):
-            seed = args.seed + i
-            spec = EpisodeSpec(index=i, seed=seed, task=task.name,
-                               instruction=task.instruction_for(seed), start_pose=robot.home,
-                               time_limit_s=task.time_limit_s)
-            if labeller is not None and i > 0:
-                from vlaconf.runtime.operator import OperatorStop
-
-                try:
-                    labeller.confirm_reset(spec)
-                except OperatorStop:
-                    break
-            result = await loop.run_episode(spec)
-            results.append(result)
-            console.print(_episode_line(result))
-            if labeller is not None and labeller.stop_requested:
-                break
+        return await _episodes(args, task, robot, loop, labeller, control, console)
     finally:
         loop.close()
         stack.close()
         for sink in sinks:
             sink.close()
+        if tel is not None:
+            tel.close()
+
+
+async def _episodes(args: argparse.Namespace, task: BaseTaskConfig, robot: RobotDescription,
+                    loop: ControlLoop, labeller: OperatorLabeller | None,
+                    control: ControlPlane | None, console: Console) -> list[EpisodeResult]:
+    results: list[EpisodeResult] = []
+    for i in range(args.episodes):
+        seed = args.seed + i
+        spec = EpisodeSpec(index=i, seed=seed, task=task.name,
+                           instruction=task.instruction_for(seed), start_pose=robot.home,
+                           time_limit_s=task.time_limit_s)
+        if labeller is not None and i > 0:
+            from vlaconf.runtime.operator import OperatorStop
+
+            try:
+                labeller.confirm_reset(spec)
+            except OperatorStop:
+                break
+        if control is not None and control.arbiter.estopped_by is not None:
+            console.print(f"e-stop latched by station {control.arbiter.estopped_by}: "
+                          "waiting for a resume")
+            await control.wait_resumed()
+        result = await loop.run_episode(spec)
+        results.append(result)
+        console.print(_episode_line(result))
+        if labeller is not None and labeller.stop_requested:
+            break
     return results
 
 
@@ -341,6 +383,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.estimator is not None and (not args.assist or args.policy != "builtin"):
         print("error: --estimator needs --assist and --policy builtin (a policy with features)",
               file=sys.stderr)
+        return 2
+    bad = validate(args)
+    if bad is not None:
+        print(f"error: {bad}", file=sys.stderr)
         return 2
     if args.collect and (args.assist or args.record is None):
         print("error: --collect runs unassisted episodes for calibration: it needs --record DIR "

@@ -226,6 +226,9 @@ class TelemetrySink:
         self._last_sent = -heartbeat_steps
         self._spec: EpisodeSpec | None = None
 
+    def close(self) -> None:
+        """Nothing of its own to close: the `RobotTelemetry` it publishes through has an owner."""
+
     def start_episode(self, spec: EpisodeSpec) -> None:
         self._spec, self._last_state, self._last_sent = spec, None, -self.heartbeat_steps
         self.publish_us = []
