@@ -10,18 +10,19 @@ first layer's matvec is exact: W @ [vl; s2] + b = (W_vl @ vl + b) + W_mx @ s2.
 Exact rewrites make it cheap on one core:
 - the input normalisation is folded into the first linear maps;
 - M_mix's last Linear and W_proj's Linear (no activation between) are one matrix,
-  with LayerNorm's mean subtraction folded in, and stacked with a copy scaled by
-  sqrt(proj_dim) * LN weight, so one matvec gives both the centred h and its affine;
+  with LayerNorm's mean subtraction folded in (a second, LN-weight-scaled copy of its
+  columns cost more in the matvec than the one multiply it saved);
 - the step conditioning depends only on k_hat in [0, K), so (1 + gamma), beta and
-  the gate, with the post-LN affine folded in, are tables of shape (K, nb, 1, proj_dim);
+  the gate, with the post-LN affine folded in, are per-k_hat rows of (nb, 1, proj_dim);
 and the trained and prior branches run stacked (nb = 2) as block-diagonal matvecs.
 The prior's output normalisation is folded into its last coin layer.
 
 At these sizes numpy's per-call overhead, not arithmetic, is the cost (measured here:
-about 0.3 us for a ufunc on preallocated arrays, 0.5-0.7 us once a Python scalar or a
-fresh output is involved). So every operand is a preallocated array or view (no
-scalars, no temporaries), every op writes with `out=`, and weights are stored
-(in, out) so each matvec is `np.dot(x, W)`, OpenBLAS's faster gemv variant here.
+about 0.3 us for a ufunc on same-shape preallocated arrays, 0.6-0.7 us once an operand
+broadcasts or a Python scalar or a fresh output is involved, ~0.03 us an attribute
+load). So every operand is a preallocated array or view (no scalars, no temporaries),
+bound once into tuples the step unpacks, every op writes into its output, and weights
+are stored (in, out) so each matvec is `np.dot(x, W)`, OpenBLAS's faster gemv here.
 """
 
 from __future__ import annotations
