@@ -34,10 +34,10 @@ from typing import Protocol
 
 import numpy as np
 
-from vlaconf.confidence.estimator import Estimator
+from vlaconf.confidence.estimator import Estimator, PreparedTap
 from vlaconf.confidence.tap import FeatureTap
 from vlaconf.drivers.description import JointLimits
-from vlaconf.policies.base import Observation, PolicyOutput
+from vlaconf.policies.base import Observation, Policy, PolicyMetadata, PolicyOutput
 from vlaconf.runtime.episode import Command, EpisodeResult, EpisodeSpec, FloatArray
 from vlaconf.supervisor.config import SupervisorConfig
 from vlaconf.supervisor.handoff import Event, Handoff, State
@@ -63,30 +63,65 @@ class ConfidenceSource(Protocol):
 
 
 class EstimatorConfidence:
-    """VLAConf: `Estimator.update` on the newest chunk's features, every control step."""
+    """VLAConf: each chunk's features prepared once (`Estimator.prepare`; on the inference
+    thread when the policy is wrapped in `PreparingPolicy`), `Estimator.update` every step."""
 
     name = "vlaconf"
 
     def __init__(self, estimator: Estimator):
         self.estimator = estimator
-        self._tap: FeatureTap | None = None
+        self._prepared: PreparedTap | None = None  # the installed chunk's (control thread)
+        # Set on the inference thread by `prepare`, read in `on_chunk`: one attribute
+        # assignment of an immutable pair, so no lock.
+        self._ready: tuple[FeatureTap, PreparedTap] | None = None
+        self.prepared_off_loop = 0  # chunks whose features were prepared on the inference thread
 
     def reset(self) -> None:
         self.estimator.reset()
-        self._tap = None
+        self._prepared = self._ready = None
+
+    def prepare(self, features: FeatureTap) -> None:
+        """Inference thread, right after the forward pass: the chunk's per-chunk work."""
+        if not features.is_empty:
+            self._ready = (features, self.estimator.prepare(features))
 
     def on_chunk(self, output: PolicyOutput) -> None:
         f = output.features
         if f.visual is None and f.language is None:
             raise ValueError("the policy emits no features: the VLAConf estimator cannot score it "
                              "(the scripted policy has none; use a feature-tapping policy)")
-        self._tap = f
+        ready = self._ready
+        if ready is not None and ready[0] is f:
+            self._prepared = ready[1]
+            self.prepared_off_loop += 1
+        else:  # not wrapped (or another tap): prepare here, on the control thread
+            self._prepared = self.estimator.prepare(f)
 
     def reading(self, obs: Observation) -> float | None:
-        if self._tap is None:
+        if self._prepared is None:
             return None
         # obs.step is 0-based; the estimator counts steps from 1 (strictly increasing).
-        return self.estimator.update(self._tap, obs.state, obs.step + 1).p_success
+        return self.estimator.update(self._prepared, obs.state, obs.step + 1).p_success
+
+
+class PreparingPolicy:
+    """Policy wrapper: after each `infer` (on the loop's inference thread) hands the chunk's
+    features to `EstimatorConfidence.prepare`, so that work stays off the control loop."""
+
+    def __init__(self, inner: Policy, source: EstimatorConfidence):
+        self.inner, self.source = inner, source
+
+    @property
+    def metadata(self) -> PolicyMetadata:
+        return self.inner.metadata
+
+    def reset(self, *, instruction: str, seed: int) -> None:
+        self.inner.reset(instruction=instruction, seed=seed)
+
+    def infer(self, obs: Observation) -> PolicyOutput:
+        out = self.inner.infer(obs)
+        self.source.prepare(out.features)
+        return out
 
 
 class ScheduledConfidence:

@@ -23,7 +23,13 @@ from vlaconf.drivers.description import RobotDescription, load_robot
 from vlaconf.policies.base import Policy
 from vlaconf.policies.experts import build_expert
 from vlaconf.policies.vla_checkpoint import VLACheckpointError
-from vlaconf.runtime.assist import AssistHook, ConfidenceSource, TappedConfidence
+from vlaconf.runtime.assist import (
+    AssistHook,
+    ConfidenceSource,
+    EstimatorConfidence,
+    PreparingPolicy,
+    TappedConfidence,
+)
 from vlaconf.runtime.cli_telemetry import TelemetryStack, add_arguments, open_telemetry, validate
 from vlaconf.runtime.config import LoopConfig, load_loop_config
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepSink
@@ -301,6 +307,8 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
             tel = open_telemetry(args, robot.name, sup.handoff.leader_stale_s)
         control = None if tel is None else tel.control
         assist = _assist(args, stack, robot, control)
+        if assist is not None and isinstance(assist.source, EstimatorConfidence):
+            policy = PreparingPolicy(policy, assist.source)  # Estimator.prepare off the loop
         tapped = None
         if assist is not None and (args.ros or args.telemetry):
             tapped = TappedConfidence(assist.source)  # telemetry reads each step's reading
