@@ -108,7 +108,7 @@ def session(args: argparse.Namespace, seeds: list[int], *, assisted: bool, tau: 
     """Run `seeds` in one control loop (one session: the help budget spans its episodes)."""
     from vlaconf.drivers.description import load_robot
     from vlaconf.policies.builtin_vla import BuiltinVLA
-    from vlaconf.runtime.assist import AssistHook, EstimatorConfidence
+    from vlaconf.runtime.assist import AssistHook, EstimatorConfidence, PreparingPolicy
     from vlaconf.runtime.collect import record_sizes
     from vlaconf.runtime.config import load_loop_config
     from vlaconf.runtime.loop import ControlLoop
@@ -120,7 +120,7 @@ def session(args: argparse.Namespace, seeds: list[int], *, assisted: bool, tau: 
 
     robot, task, loop_cfg = load_robot("fr3"), load_task(args.task), load_loop_config("default")
     stack = build_sim_stack(robot, task, loop_cfg, realtime=False)
-    policy = BuiltinVLA(args.policy, flow_steps=10, threads=1)
+    policy: Any = BuiltinVLA(args.policy, flow_steps=10, threads=1)
     dims = tap_dims(policy)
     assert dims is not None
     taps = LatestTap(dims)
@@ -131,8 +131,9 @@ def session(args: argparse.Namespace, seeds: list[int], *, assisted: bool, tau: 
     hooks: list[Any] = [taps]
     assist = None
     if assisted:
-        est = load_estimator(args.estimator, dims)
-        assist = AssistHook(cfg, robot.limits, sim_leader(stack, robot), EstimatorConfidence(est),
+        source = EstimatorConfidence(load_estimator(args.estimator, dims))
+        policy = PreparingPolicy(policy, source)  # as vlaconf-deploy: prepare off the loop
+        assist = AssistHook(cfg, robot.limits, sim_leader(stack, robot), source,
                             period_s=loop_cfg.period, tau=tau, safety=safety)
         hooks.append(assist)
     hooks.append(SafetyFilterHook(safety))

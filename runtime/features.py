@@ -78,12 +78,16 @@ class TapDims:
 
 
 def tap_dims(policy: Any) -> TapDims | None:
-    """The pooled tap widths of a feature-tapping policy (the built-in VLA, also inside a
-    wrapper with a `.policy`), None for a policy without a known backbone."""
+    """The pooled tap widths of a feature-tapping policy (the built-in VLA, also inside
+    wrappers that keep it as `.policy` or `.inner`: `JudgedPolicy`, `PreparingPolicy`), None
+    for a policy without a known backbone."""
     from vlaconf.policies.builtin_vla import BuiltinVLA
 
-    while not isinstance(policy, BuiltinVLA) and hasattr(policy, "policy"):
-        policy = policy.policy
+    while not isinstance(policy, BuiltinVLA):
+        inner = getattr(policy, "policy", None) or getattr(policy, "inner", None)
+        if inner is None:
+            break
+        policy = inner
     if isinstance(policy, BuiltinVLA):
         return TapDims(visual=policy.cfg.d_model, language=policy.cfg.d_model)
     return None

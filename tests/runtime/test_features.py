@@ -202,6 +202,11 @@ def test_estimator_is_checked_against_the_policy(tmp_path: Path, vla: Path) -> N
     with pytest.raises(ValueError, match="not a VLAConf estimator"):
         load_estimator(vla, dims)
     assert tap_dims(BuiltinVLA(vla)) == dims and tap_dims(object()) is None
+    from vlaconf.confidence.estimator import Estimator
+    from vlaconf.runtime.assist import EstimatorConfidence, PreparingPolicy
+
+    wrapped = PreparingPolicy(BuiltinVLA(vla), EstimatorConfidence(Estimator.load(good)))
+    assert tap_dims(wrapped) == dims
 
 
 def test_deploy_refuses_an_estimator_without_a_feature_policy(tmp_path: Path) -> None:
