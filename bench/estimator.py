@@ -32,16 +32,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
-import sys
 import time
-import types
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from revision import load_revision
 from threadpoolctl import threadpool_limits
 
 from vlaconf.confidence.checkpoint import Checkpoint
@@ -52,34 +49,9 @@ from vlaconf.confidence.tap import FeatureTap
 from vlaconf.policies.vla_model import STATE_DIM, VLAConfig
 from vlaconf.runtime.config import LoopConfig
 
-ROOT = Path(__file__).resolve().parents[1]
 BLOCK = 512  # steps per interleaved block (a multiple of the chunk cadence keeps blocks aligned)
 EPISODE = 300  # steps per episode: reset() after each
 WARMUP = 1000  # first steps of each run left out
-
-
-def load_revision(rev: str, modules: list[tuple[str, str]]) -> dict[str, types.ModuleType]:
-    """Modules (name, path in the repository) as they were at git revision `rev`, loaded in
-    order, each seeing the earlier ones under their real names; sys.modules is restored."""
-    saved = {name: sys.modules.get(name) for name, _ in modules}
-    out: dict[str, types.ModuleType] = {}
-    try:
-        for name, path in modules:
-            src = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=ROOT, check=True,
-                                 capture_output=True, text=True).stdout
-            mod = types.ModuleType(name)
-            mod.__package__ = name.rpartition(".")[0]
-            mod.__file__ = f"{rev}:{path}"
-            sys.modules[name] = mod
-            exec(compile(src, mod.__file__, "exec"), mod.__dict__)
-            out[name] = mod
-    finally:
-        for name, old in saved.items():
-            if old is None:
-                sys.modules.pop(name, None)
-            else:
-                sys.modules[name] = old
-    return out
 
 
 @dataclass

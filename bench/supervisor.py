@@ -20,47 +20,19 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
-import sys
 import time
-import types
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
+from revision import load_revision
 
 from vlaconf.drivers.description import load_robot
 from vlaconf.supervisor.config import load_supervisor_config
 from vlaconf.supervisor.safety import SafetyFilter
 from vlaconf.supervisor.transitions import TransitionPlanner
 
-ROOT = Path(__file__).resolve().parents[1]
 BLOCK = 250  # calls per interleaved block with --baseline
-
-
-def load_revision(rev: str, modules: list[tuple[str, str]]) -> dict[str, types.ModuleType]:
-    """Modules (name, path in the repository) as they were at git revision `rev`, loaded in
-    order, each seeing the earlier ones under their real names; sys.modules is restored."""
-    saved = {name: sys.modules.get(name) for name, _ in modules}
-    out: dict[str, types.ModuleType] = {}
-    try:
-        for name, path in modules:
-            src = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=ROOT, check=True,
-                                 capture_output=True, text=True).stdout
-            mod = types.ModuleType(name)
-            mod.__package__ = name.rpartition(".")[0]
-            mod.__file__ = f"{rev}:{path}"
-            sys.modules[name] = mod
-            exec(compile(src, mod.__file__, "exec"), mod.__dict__)
-            out[name] = mod
-    finally:
-        for name, old in saved.items():
-            if old is None:
-                sys.modules.pop(name, None)
-            else:
-                sys.modules[name] = old
-    return out
 
 
 def interleaved(calls: list[Callable[[int], object]], n: int) -> list[np.ndarray]:

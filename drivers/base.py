@@ -8,6 +8,7 @@ time on hardware).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -45,6 +46,17 @@ class StaleFrameError(DriverError):
             f"camera {camera!r}: newest frame is {age_s * 1e3:.1f} ms old (limit {max_age_s * 1e3:.1f} ms)"
         )
 
+
+
+def fresh(frame: Frame | None, camera: str, max_age: float) -> Frame:
+    """`frame` if it was captured at most `max_age` [s] ago on `time.monotonic()` (the
+    loop's clock); otherwise `StaleFrameError` (infinitely old when there is none yet)."""
+    if frame is None:
+        raise StaleFrameError(camera, float("inf"), max_age)
+    age = time.monotonic() - frame.timestamp
+    if age > max_age:
+        raise StaleFrameError(camera, age, max_age)
+    return frame
 
 @dataclass(frozen=True, kw_only=True)
 class ArmState:

@@ -27,7 +27,6 @@ from __future__ import annotations
 import atexit
 import logging
 import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -36,7 +35,7 @@ import pyrealsense2 as rs
 from pydantic import Field, model_validator
 
 from vlaconf.configs.loader import StrictModel, load_model
-from vlaconf.drivers.base import DriverError, Frame, StaleFrameError
+from vlaconf.drivers.base import DriverError, Frame, fresh
 from vlaconf.drivers.l515_frames import FramesetProcessor, L515Stats, to_intrinsics
 from vlaconf.sim.l515_model import Intrinsics
 
@@ -310,12 +309,7 @@ class L515Camera:
         """The newest frame; `StaleFrameError` if none yet, or if it was captured over `max_age` [s] ago."""
         with self._lock:
             frame = self._frame
-        if frame is None:
-            raise StaleFrameError(self._name, float("inf"), max_age)
-        age = time.monotonic() - frame.timestamp
-        if age > max_age:
-            raise StaleFrameError(self._name, age, max_age)
-        return frame
+        return fresh(frame, self._name, max_age)
 
     def _run(self, stream: L515Stream, processor: FramesetProcessor) -> None:
         timeout = self._config.wait_timeout_ms

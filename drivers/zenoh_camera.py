@@ -17,7 +17,7 @@ from typing import Any
 
 import zenoh
 
-from vlaconf.drivers.base import Frame, StaleFrameError
+from vlaconf.drivers.base import Frame, fresh
 from vlaconf.sim.hil_protocol import decode_frame
 
 log = logging.getLogger(__name__)
@@ -51,12 +51,7 @@ class ZenohCamera:
     async def latest(self, max_age: float) -> Frame:
         with self._lock:
             frame = self._frame
-        if frame is None:
-            raise StaleFrameError(self._name, float("inf"), max_age)
-        age = time.monotonic() - frame.timestamp
-        if age > max_age:
-            raise StaleFrameError(self._name, age, max_age)
-        return frame
+        return fresh(frame, self._name, max_age)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
