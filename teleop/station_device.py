@@ -18,10 +18,12 @@ a robot it cannot drive.
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
-from vlaconf.teleop.gello import GelloLeader
 from vlaconf.teleop.leader import FloatArray, LeaderReading
+
+if TYPE_CHECKING:  # the gello extra (dynamixel-sdk) is needed only with a GELLO at the station
+    from vlaconf.teleop.gello import GelloLeader
 
 
 @runtime_checkable

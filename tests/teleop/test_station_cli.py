@@ -181,3 +181,12 @@ def test_station_answers_an_alert_and_the_episode_records_the_handoff(tmp_path: 
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(timeout=10)
+
+
+def test_a_station_host_needs_no_simulator_policy_or_gello_extra() -> None:
+    code = ("import sys, vlaconf.teleop.station_cli; "
+            "print(' '.join(sorted({m.split('.')[0] for m in sys.modules})))")
+    loaded = set(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                                timeout=60).stdout.split())
+    heavy = {"torch", "mujoco", "pinocchio", "ruckig", "cv2", "dynamixel_sdk", "serial"}
+    assert loaded.isdisjoint(heavy), loaded & heavy
