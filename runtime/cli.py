@@ -50,6 +50,7 @@ from vlaconf.supervisor.config import load_supervisor_config
 
 if TYPE_CHECKING:
     from vlaconf.runtime.control_plane import ControlPlane
+    from vlaconf.runtime.features import LatestTap
     from vlaconf.runtime.hw_stack import HwStack
     from vlaconf.runtime.operator import OperatorLabeller
 
@@ -244,7 +245,8 @@ class _Sink(StepSink, Protocol):
 
 def _sinks(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConfig,
            stack: SimStack | HwStack, loop_cfg: LoopConfig, assist_hook: AssistHook | None,
-           tapped: TappedConfidence | None, tel: TelemetryStack | None = None) -> list[_Sink]:
+           tapped: TappedConfidence | None, tel: TelemetryStack | None = None,
+           taps: LatestTap | None = None) -> list[_Sink]:
     """Per-step sinks: the ROS 2 bridge first (its notes then reach the recording), then the
     recorder, then zenoh telemetry. A sink that cannot start closes the ones already open."""
     sinks: list[_Sink] = []
@@ -268,7 +270,7 @@ def _sinks(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConf
             cams = {c.name: sizes[c.name] for c in stack.cameras if c.name in sizes}
             sinks.append(EpisodeRecorder.open(
                 args.record, cameras=cams, loop=loop_cfg, robot=robot.name,
-                supervisor_state=None if assist_hook is None else assist_hook.state_at))
+                supervisor_state=None if assist_hook is None else assist_hook.state_at, taps=taps))
         if tel is not None:
             from vlaconf.runtime.telemetry import TelemetrySink
 
@@ -326,7 +328,15 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
 
             estop = None if assist_hook is None else assist_hook.request_estop
             hooks.insert(len(hooks) - 1, ControlPlaneHook(control, estop))
-        sinks = _sinks(args, robot, task, stack, loop_cfg, assist_hook, tapped, tel)
+        taps = None
+        if args.record is not None:
+            from vlaconf.runtime.features import LatestTap, tap_dims
+
+            dims = tap_dims(policy)
+            if dims is not None:  # a feature-tapping policy: its pooled features are recorded
+                taps = LatestTap(dims)
+                hooks.insert(0, taps)  # passive; the safety filter stays last
+        sinks = _sinks(args, robot, task, stack, loop_cfg, assist_hook, tapped, tel, taps)
     except BaseException:
         for part in (*sinks, *([tel] if tel else []), stack):
             part.close()
