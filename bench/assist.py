@@ -108,12 +108,13 @@ def session(args: argparse.Namespace, seeds: list[int], *, assisted: bool, tau: 
     """Run `seeds` in one control loop (one session: the help budget spans its episodes)."""
     from vlaconf.drivers.description import load_robot
     from vlaconf.policies.builtin_vla import BuiltinVLA
-    from vlaconf.runtime.assist import AssistHook, EstimatorConfidence, PreparingPolicy
+    from vlaconf.runtime.assist import AssistHook
     from vlaconf.runtime.collect import record_sizes
     from vlaconf.runtime.config import load_loop_config
     from vlaconf.runtime.loop import ControlLoop
     from vlaconf.runtime.recorder import EpisodeRecorder
     from vlaconf.runtime.sim_stack import build_sim_stack, sim_leader
+    from vlaconf.runtime.sources import EstimatorConfidence, PreparingPolicy
     from vlaconf.sim.task_config import load_task
     from vlaconf.supervisor.config import load_supervisor_config
     from vlaconf.supervisor.safety import SafetyFilter, SafetyFilterHook

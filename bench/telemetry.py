@@ -23,9 +23,9 @@ import numpy as np
 import zenoh
 
 from vlaconf.policies.base import Observation
-from vlaconf.runtime.assist import ScheduledConfidence
 from vlaconf.runtime.episode import Command, EpisodeResult, EpisodeSpec, StepRecord
 from vlaconf.runtime.fleet import robot_config, station_config, to_zenoh
+from vlaconf.runtime.sources import ScheduledConfidence
 from vlaconf.runtime.telemetry import RobotTelemetry, TappedConfidence, TelemetrySink
 from vlaconf.runtime.telemetry_codec import decode_state, fleet_key
 from vlaconf.supervisor.config import load_supervisor_config

@@ -19,10 +19,11 @@ from vlaconf.drivers.mujoco_camera import MujocoCamera
 from vlaconf.drivers.mujoco_gripper import MujocoGripper
 from vlaconf.policies.base import Policy
 from vlaconf.policies.experts import build_expert
-from vlaconf.runtime.assist import AssistHook, ConfidenceSource
+from vlaconf.runtime.assist import AssistHook
 from vlaconf.runtime.clock import Clock, LockstepClock, RealtimeClock
 from vlaconf.runtime.config import LoopConfig
 from vlaconf.runtime.episode import LoopHook
+from vlaconf.runtime.sources import ConfidenceSource
 from vlaconf.sim.l515_model import NoiseModel
 from vlaconf.sim.scene import SCENE_CAMERA, WRIST_CAMERA
 from vlaconf.sim.task_config import StreamConfig, TaskConfig

@@ -27,9 +27,9 @@ from typing import Any, Protocol
 import numpy as np
 import zenoh
 
-from vlaconf.runtime.assist import TappedConfidence
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
 from vlaconf.runtime.fleet import ClaimArbiter
+from vlaconf.runtime.sources import TappedConfidence
 from vlaconf.runtime.telemetry_codec import (
     TOPICS,
     AlertMsg,

@@ -13,11 +13,12 @@ import pytest
 from vlaconf.drivers.description import RobotDescription, load_robot
 from vlaconf.policies.base import Observation
 from vlaconf.policies.experts import build_expert
-from vlaconf.runtime.assist import AssistHook, ScheduledConfidence
+from vlaconf.runtime.assist import AssistHook
 from vlaconf.runtime.config import LoopConfig
 from vlaconf.runtime.episode import Command, EpisodeResult, EpisodeSpec, StepRecord
 from vlaconf.runtime.loop import ControlLoop
 from vlaconf.runtime.sim_stack import SimStack, build_policy, build_sim_stack
+from vlaconf.runtime.sources import ScheduledConfidence
 from vlaconf.sim.task_config import TaskConfig, load_task
 from vlaconf.supervisor.config import SupervisorConfig, load_supervisor_config
 from vlaconf.supervisor.safety import SafetyFilter, SafetyFilterHook

@@ -136,7 +136,7 @@ def test_assist_hands_off_and_records_the_supervisor_state(tmp_path: Path,
 
 def test_assist_without_a_confidence_source_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--task", "cup_on_table", "--assist"]) == 2
-    assert "needs a confidence source" in capsys.readouterr().err
+    assert "needs exactly one confidence source" in capsys.readouterr().err
     assert main(["--task", "cup_on_table", "--assist", "--trigger-script", "5-9",
                  "--leader", "gello"]) == 2
     assert "--leader-port and --gello-calibration" in capsys.readouterr().err

@@ -381,10 +381,11 @@ class WallPace:
 @pytest.mark.slow
 def test_assisted_sim_episode_with_a_remote_operator(pool: Sessions) -> None:
     from vlaconf.drivers.description import load_robot
-    from vlaconf.runtime.assist import AssistHook, ScheduledConfidence
+    from vlaconf.runtime.assist import AssistHook
     from vlaconf.runtime.config import LoopConfig
     from vlaconf.runtime.loop import ControlLoop
     from vlaconf.runtime.sim_stack import build_policy, build_sim_stack
+    from vlaconf.runtime.sources import ScheduledConfidence
     from vlaconf.runtime.telemetry import TappedConfidence, TelemetrySink
     from vlaconf.sim.task_config import load_task
     from vlaconf.supervisor.config import load_supervisor_config

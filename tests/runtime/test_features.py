@@ -203,7 +203,7 @@ def test_estimator_is_checked_against_the_policy(tmp_path: Path, vla: Path) -> N
         load_estimator(vla, dims)
     assert tap_dims(BuiltinVLA(vla)) == dims and tap_dims(object()) is None
     from vlaconf.confidence.estimator import Estimator
-    from vlaconf.runtime.assist import EstimatorConfidence, PreparingPolicy
+    from vlaconf.runtime.sources import EstimatorConfidence, PreparingPolicy
 
     wrapped = PreparingPolicy(BuiltinVLA(vla), EstimatorConfidence(Estimator.load(good)))
     assert tap_dims(wrapped) == dims
@@ -237,12 +237,13 @@ def _episode(tmp_path: Path, vla: Path, *, estimator: Path | None, time_limit_s:
     """One lockstep cup episode of the tiny VLA, recorded with features (and assisted)."""
     from vlaconf.drivers.description import load_robot
     from vlaconf.policies.vla_checkpoint import load
-    from vlaconf.runtime.assist import AssistHook, EstimatorConfidence
+    from vlaconf.runtime.assist import AssistHook
     from vlaconf.runtime.collect import record_sizes
     from vlaconf.runtime.episode import EpisodeSpec
     from vlaconf.runtime.loop import ControlLoop
     from vlaconf.runtime.recorder import EpisodeRecorder
     from vlaconf.runtime.sim_stack import build_sim_stack, sim_leader
+    from vlaconf.runtime.sources import EstimatorConfidence
     from vlaconf.sim.task_config import load_task
     from vlaconf.supervisor.config import load_supervisor_config
     from vlaconf.supervisor.safety import SafetyFilter, SafetyFilterHook

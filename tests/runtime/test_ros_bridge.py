@@ -303,10 +303,11 @@ def test_assisted_episode_publishes_every_handoff_state(robot: RobotDescription)
     import asyncio
 
     from vlaconf.policies.experts import build_expert
-    from vlaconf.runtime.assist import AssistHook, ScheduledConfidence, TappedConfidence
+    from vlaconf.runtime.assist import AssistHook
     from vlaconf.runtime.config import LoopConfig
     from vlaconf.runtime.loop import ControlLoop
     from vlaconf.runtime.sim_stack import build_policy, build_sim_stack
+    from vlaconf.runtime.sources import ScheduledConfidence, TappedConfidence
     from vlaconf.sim.task_config import load_task
     from vlaconf.supervisor.config import load_supervisor_config
     from vlaconf.supervisor.safety import SafetyFilter, SafetyFilterHook

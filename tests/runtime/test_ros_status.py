@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from vlaconf.policies.base import Observation
-from vlaconf.runtime.assist import ScheduledConfidence, TappedConfidence
 from vlaconf.runtime.ros_status import (
     ERROR,
     OK,
@@ -17,6 +16,7 @@ from vlaconf.runtime.ros_status import (
     confidence_status,
     supervisor_status,
 )
+from vlaconf.runtime.sources import ScheduledConfidence, TappedConfidence
 
 
 def status(**kw: object) -> StepStatus:

@@ -14,9 +14,9 @@ import pytest
 import zenoh
 
 from vlaconf.policies.base import Observation
-from vlaconf.runtime.assist import ScheduledConfidence
 from vlaconf.runtime.episode import Command, EpisodeResult, EpisodeSpec, StepRecord
 from vlaconf.runtime.fleet import robot_config, station_config
+from vlaconf.runtime.sources import ScheduledConfidence
 from vlaconf.runtime.station import StationClient
 from vlaconf.runtime.telemetry import RobotTelemetry, TappedConfidence, TelemetryError, TelemetrySink
 from vlaconf.runtime.telemetry_codec import (

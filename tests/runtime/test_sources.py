@@ -14,7 +14,7 @@ from vlaconf.confidence.estimator import Estimator
 from vlaconf.confidence.model import VLAConfNet
 from vlaconf.confidence.tap import FeatureTap
 from vlaconf.policies.base import Observation, PolicyMetadata, PolicyOutput
-from vlaconf.runtime.assist import EstimatorConfidence, PreparingPolicy
+from vlaconf.runtime.sources import EstimatorConfidence, PreparingPolicy
 
 
 def _estimator() -> Estimator:

@@ -1,0 +1,92 @@
+"""`vlaconf-deploy`'s command line: every flag, with the reason for its default."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from vlaconf.runtime.cli_telemetry import add_arguments
+from vlaconf.runtime.sim_stack import POLICIES
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="vlaconf-deploy",
+        description="Run a VLA policy closed-loop on a task. The MuJoCo simulation of the FR3, "
+        "its camera and the task scene is the default robot.",
+    )
+    p.add_argument("--task", required=True,
+                   help="task name (configs/tasks/<name>.yaml) or path to a task YAML")
+    p.add_argument("--suite", default=None,
+                   help="shifted suite of the task (configs/suites/<task>/<suite>.yaml): "
+                        "camera_pose, lighting, background, robot_init, layout, sensor_noise, "
+                        "unseen_colors, paraphrase (default: standard)")
+    p.add_argument("--episodes", type=int, default=3, help="number of episodes (default 3)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the first episode; episode i uses seed+i (default 0)")
+    p.add_argument("--robot", default="sim", choices=("sim", "fr3"),
+                   help="sim: the in-process MuJoCo FR3 (default); fr3: a Franka over the libfranka "
+                        "protocol at --robot-ip (a real FR3, or `vlaconf-sim serve` for HIL); "
+                        "fr3 always runs on the wall clock")
+    p.add_argument("--robot-ip", default=None, help="the Franka's address (with --robot fr3)")
+    p.add_argument("--zenoh", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
+                   help="zenoh endpoint for camera frames and HIL status (with --robot fr3)")
+    p.add_argument("--camera", default="zenoh", choices=("zenoh", "l515"),
+                   help="with --robot fr3: scene frames over zenoh (the HIL server's, default) or "
+                        "from a RealSense L515 on this machine (docs/hardware.md); with the L515 "
+                        "use a loop config with max_frame_age_s 0.1")
+    p.add_argument("--camera-config", type=Path, default=None, metavar="FILE",
+                   help="with --camera l515: the L515 YAML (serial, modes; default: built-in)")
+    p.add_argument("--no-hil", action="store_true",
+                   help="with --robot fr3: a real robot, no HIL server (success is unlabelled)")
+    p.add_argument("--realtime", action="store_true",
+                   help="run on the wall clock (physics on its own thread) instead of lockstep")
+    p.add_argument("--policy", default="scripted", choices=POLICIES,
+                   help="policy to run: scripted (default, the task's scripted expert) or builtin "
+                        "(the built-in VLA; no trained checkpoint ships yet, see docs/policy.md)")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="with --policy builtin: the built-in VLA's checkpoint (vlaconf-policy train)")
+    p.add_argument("--robot-config", default="fr3",
+                   help="robot name (configs/robots/<name>.yaml) or path (default fr3)")
+    p.add_argument("--loop-config", default="default",
+                   help="loop settings: name under configs/runtime/ or path (default: default)")
+    p.add_argument("--supervisor-config", default=None, metavar="FILE",
+                   help="supervisor YAML: safety rules, limits and margins "
+                        "(default: configs/supervisor/default.yaml)")
+    p.add_argument("--assist", action="store_true",
+                   help="confidence-triggered teleop handoff: when confidence falls below tau "
+                        "the leader takes over for at most K chunks (docs/teleop.md)")
+    p.add_argument("--leader", default="sim", choices=("sim", "gello", "remote"),
+                   help="with --assist: the simulated teleoperator (default) or a GELLO arm")
+    p.add_argument("--leader-port", default=None, help="GELLO serial port (with --leader gello)")
+    p.add_argument("--gello-calibration", type=Path, default=None,
+                   help="GELLO calibration YAML (with --leader gello)")
+    p.add_argument("--trigger-script", default=None, metavar="WINDOWS",
+                   help="with --assist and a policy without features (the scripted expert): "
+                        "inject low confidence in step windows, e.g. '40-60,120-130'; recorded "
+                        "as source 'schedule', never as an estimate")
+    p.add_argument("--estimator", type=Path, default=None, metavar="CKPT",
+                   help="with --assist and --policy builtin: the calibrated VLAConf estimator "
+                        "(vlaconf-confidence train/calibrate) on the policy's features; tau is "
+                        "the supervisor config's trigger.tau (docs/dataset.md, feature columns)")
+    p.add_argument("--expert-trigger", type=float, default=None, metavar="RAD",
+                   help="with --assist in sim: hand over when the policy's chunk deviates from "
+                        "the scripted expert's by more than RAD on a joint (or disagrees on the "
+                        "gripper); privileged, for DAgger rollouts (docs/policy.md), recorded as "
+                        "source 'expert-agreement', never as an estimate")
+    p.add_argument("--collect", action="store_true",
+                   help="calibration rollouts: unassisted episodes, each labelled by the operator "
+                        "by key at its end (y/n/u, a pedal mapped to keys works); the next one "
+                        "starts only after the operator confirms the scene is reset")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="record every episode to DIR (LeRobotDataset v3 layout, docs/dataset.md)")
+    p.add_argument("--ros", action="store_true",
+                   help="publish joint states, the camera and supervisor/confidence diagnostics "
+                        "on ROS 2 (rclpy, Fast DDS; docs/ros2.md)")
+    p.add_argument("--ros-config", default="default", metavar="NAME|FILE",
+                   help="with --ros: bridge settings (configs/ros/<name>.yaml or a path)")
+    p.add_argument("--json", type=Path, default=None, metavar="FILE",
+                   help="also write the per-episode results and the summary as JSON")
+    p.add_argument("-v", "--verbose", action="store_true", help="log warnings and details")
+    add_arguments(p)
+    return p
