@@ -266,6 +266,18 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
             tel.close()
 
 
+async def _recovered(loop: ControlLoop, labeller: OperatorLabeller | None) -> None:
+    """Before an episode: a faulted arm (a Franka after a reflex) recovers only when an
+    operator present (--collect) asks for it; otherwise `DriverError` stops the run."""
+    fault = getattr(loop.arm, "fault", None)
+    if fault is None:
+        return
+    if labeller is None or not labeller.confirm_recover(fault):
+        # exit 1 through main's DriverError path: the run did not finish its episodes
+        raise DriverError(f"arm fault: {fault}; stopped (recovery needs an operator: --collect)")
+    await loop.arm.recover()  # type: ignore[attr-defined]
+
+
 async def _episodes(args: argparse.Namespace, task: BaseTaskConfig, robot: RobotDescription,
                     loop: ControlLoop, labeller: OperatorLabeller | None,
                     control: ControlPlane | None, console: Console) -> list[EpisodeResult]:
@@ -282,6 +294,7 @@ async def _episodes(args: argparse.Namespace, task: BaseTaskConfig, robot: Robot
                 labeller.confirm_reset(spec)
             except OperatorStop:
                 break
+        await _recovered(loop, labeller)
         if control is not None and control.arbiter.estopped_by is not None:
             console.print(f"e-stop latched by station {control.arbiter.estopped_by}: "
                           "waiting for a resume")

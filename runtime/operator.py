@@ -9,7 +9,8 @@ scene is reset; only then does the arm move to the start pose.
 
 Keys (a foot pedal that types keys works the same; map its switches to `y` and `n`):
   y = success, n = failure, u = unknown (kept unlabelled), q = stop after this episode;
-  at the reset prompt: Enter (or y) = go, q = stop.
+  at the reset prompt: Enter (or y) = go, q = stop;
+  after an arm fault (hardware): r = recover (libfranka's error recovery), q = stop.
 Input is read a line at a time from `stream` (stdin by default), so a terminal, a
 pedal and a script all drive it the same way; end of input counts as q.
 """
@@ -62,6 +63,12 @@ class OperatorLabeller:
                         "to move to the start pose (q = stop): ", "\nyq")
         if key == "q":
             raise OperatorStop("stopped by the operator before the episode")
+
+    def confirm_recover(self, fault: str) -> bool:
+        """After an arm fault (a reflex, a libfranka error): True once the operator has looked
+        and asks for recovery (r), False to stop (q). Nothing recovers without this."""
+        key = self._ask(f"arm fault: {fault}. Clear the cause, then r = recover, q = stop: ", "rq")
+        return key == "r"
 
     # --- LoopHook -------------------------------------------------------------------------
 

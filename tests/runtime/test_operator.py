@@ -83,3 +83,40 @@ def test_collect_needs_record_and_no_assist() -> None:
     from vlaconf.runtime.cli import main
 
     assert main(["--task", "cup_on_table", "--collect"]) == 2
+
+
+class FaultedArm:
+    """A stand-in for a faulted `FrankaArm` (only `fault` and `recover` are read here; the real
+    reflex path runs against franky-sim in tests/drivers/test_franka.py)."""
+
+    def __init__(self) -> None:
+        self.fault: str | None = "cartesian_reflex"
+        self.recovered = 0
+
+    async def recover(self) -> None:
+        self.recovered += 1
+        self.fault = None
+
+
+class _Loop:
+    def __init__(self, arm: FaultedArm) -> None:
+        self.arm = arm
+
+
+def test_a_faulted_arm_recovers_only_when_the_operator_asks() -> None:
+    import asyncio
+
+    from vlaconf.drivers.base import DriverError
+    from vlaconf.runtime.cli import _recovered
+
+    arm = FaultedArm()
+    with pytest.raises(DriverError, match="cartesian_reflex"):
+        asyncio.run(_recovered(_Loop(arm), None))  # type: ignore[arg-type]  # nobody to ask
+    assert arm.recovered == 0
+    lab, out = _labeller("x\nq\n")
+    with pytest.raises(DriverError, match="stopped"):
+        asyncio.run(_recovered(_Loop(arm), lab))  # type: ignore[arg-type]
+    assert arm.recovered == 0 and "arm fault: cartesian_reflex" in out.getvalue()
+    lab, _ = _labeller("r\n")
+    asyncio.run(_recovered(_Loop(arm), lab))  # type: ignore[arg-type]
+    assert arm.recovered == 1 and arm.fault is None
