@@ -18,29 +18,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from policy import random_checkpoint
 
 from vlaconf.policies.base import Observation
 from vlaconf.policies.builtin_vla import BuiltinVLA
 from vlaconf.policies.openpi_policy import OpenPIConfig, OpenPIPolicy
 from vlaconf.policies.serve import PolicyServer, ServeConfig, ServerThread
-from vlaconf.policies.vla_checkpoint import VLACheckpoint, load
-from vlaconf.policies.vla_data import Normaliser
-from vlaconf.policies.vla_model import VLAConfig, VLAModel
-from vlaconf.policies.vla_vocab import Vocab
+from vlaconf.policies.vla_checkpoint import load
 
 INSTRUCTION = "put the cup on the black area of the table"
-
-
-def _random_checkpoint() -> VLACheckpoint:
-    cfg = VLAConfig()
-    z8, o8 = np.zeros(8, np.float32), np.ones(8, np.float32)
-    norm = Normaliser(state_mean=z8, state_std=o8, action_mean=np.zeros((cfg.chunk, 8), np.float32),
-                      action_std=np.full((cfg.chunk, 8), 0.01, np.float32),
-                      action_low=z8 - 3, action_high=o8 + 2)
-    torch.manual_seed(0)
-    return VLACheckpoint(model=VLAModel(cfg).eval(), vocab=Vocab.from_texts([INSTRUCTION]),
-                         norm=norm, camera="observation.images.scene", record_size=(320, 180),
-                         control_hz=15.0)
 
 
 def main() -> None:
@@ -50,7 +36,7 @@ def main() -> None:
     p.add_argument("--flow-steps", type=int, default=10)
     args = p.parse_args()
     torch.set_num_threads(1)
-    ck = load(args.checkpoint) if args.checkpoint else _random_checkpoint()
+    ck = load(args.checkpoint) if args.checkpoint else random_checkpoint()
     rng = np.random.default_rng(0)
     obs = Observation(q=np.zeros(7), dq=np.zeros(7), gripper_width=0.08, gripper_command=0.0,
                       instruction=INSTRUCTION, step=0, timestamp=0.0,

@@ -31,7 +31,8 @@ from vlaconf.policies.vla_model import VLAConfig, VLAModel
 from vlaconf.policies.vla_vocab import Vocab
 
 
-def _random_checkpoint() -> VLACheckpoint:
+def random_checkpoint() -> VLACheckpoint:
+    """The default-size model with random weights (the same cost as a trained one)."""
     cfg = VLAConfig()
     z8, o8 = np.zeros(8, np.float32), np.ones(8, np.float32)
     norm = Normaliser(state_mean=z8, state_std=o8, action_mean=np.zeros((cfg.chunk, 8), np.float32),
@@ -104,7 +105,7 @@ def main() -> None:
     p.add_argument("--no-episodes", action="store_true")
     args = p.parse_args()
     torch.set_num_threads(1)
-    ckpt = load(args.checkpoint) if args.checkpoint else _random_checkpoint()
+    ckpt = load(args.checkpoint) if args.checkpoint else random_checkpoint()
     p50, p99 = bench_infer(ckpt, args.flow_steps, args.iters)
     print(f"policy_infer_p50_ms={p50:.2f}")
     print(f"policy_infer_p99_ms={p99:.2f}")
