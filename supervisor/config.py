@@ -114,6 +114,10 @@ class TriggerConfig(StrictModel):
     max_handoffs_per_episode: Annotated[int, Field(ge=0)] = 2
     cooldown_steps: Annotated[int, Field(ge=0)] = 30
     session_help_budget: Fraction = 0.2  # fraction of control steps a human may be asked for
+    # The budget's denominator never falls below this many steps, so a fresh session can be
+    # helped at all: without it the first alert (8 steps of 38) was over budget and closed
+    # within 0.5 s. 450 = one 30 s episode at 15 Hz, i.e. 90 help steps (6 s) at 0.2.
+    budget_min_steps: Annotated[int, Field(ge=1)] = 450
     min_step: Annotated[int, Field(ge=1)] = 1  # ignore readings before this step
 
 

@@ -58,7 +58,10 @@ class Trigger:
 
     @property
     def budget_exhausted(self) -> bool:
-        return self.help_steps >= self.config.session_help_budget * max(self.session_steps, 1)
+        """Help steps reached `session_help_budget` of the session's steps (counted as at
+        least `budget_min_steps`, so the first alert of a session is not over budget)."""
+        c = self.config
+        return self.help_steps >= c.session_help_budget * max(self.session_steps, c.budget_min_steps)
 
     def should_alert(self, p: float | None, step: int) -> bool:
         """True when p < tau and every budget allows a new handoff (an uncalibrated p never alerts)."""

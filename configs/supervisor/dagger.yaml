@@ -57,4 +57,5 @@ trigger:
   max_handoffs_per_episode: 8  # every deviation is a lesson; K = 4 chunks each
   cooldown_steps: 8  # one chunk of autonomy after each return, to see it go wrong again
   session_help_budget: 1.0
+  budget_min_steps: 450  # the budget's denominator is at least one 30 s episode
   min_step: 1

@@ -53,4 +53,5 @@ trigger:
   max_handoffs_per_episode: 2
   cooldown_steps: 30
   session_help_budget: 0.2
+  budget_min_steps: 450  # the budget's denominator is at least one 30 s episode
   min_step: 1

@@ -29,7 +29,7 @@ def test_conformal_false_alarm_bound_holds_on_fresh_successes():
 
 def test_trigger_budgets():
     t = Trigger(TriggerConfig(tau=0.5, max_handoffs_per_episode=2, cooldown_steps=10,
-                              session_help_budget=0.5, min_step=3))
+                              session_help_budget=0.5, min_step=3, budget_min_steps=1))
     t.start_episode()
     for _ in range(100):
         t.count_step(False)
@@ -42,3 +42,20 @@ def test_trigger_budgets():
     for _ in range(100):
         t.count_step(True)  # half the session steps were help
     assert t.budget_exhausted and not t.should_alert(0.1, 50)
+
+
+def test_a_fresh_session_can_be_helped():
+    """The first alert of a session is not over budget: 0.2 of at least 450 steps."""
+    t = Trigger(TriggerConfig(tau=0.5, session_help_budget=0.2))
+    t.start_episode()
+    for _ in range(30):
+        t.count_step(False)
+    assert t.should_alert(0.1, 30)
+    for _ in range(89):
+        t.count_step(True)
+    assert not t.budget_exhausted  # 89 help steps of 119: still under 0.2 x 450
+    t.count_step(True)
+    assert t.budget_exhausted  # 90 = 0.2 x 450
+    for _ in range(1000):
+        t.count_step(False)
+    assert not t.budget_exhausted  # 90 of 1120 once the session is long
