@@ -237,24 +237,18 @@ def test_leader_polls_goes_stale_and_reports_a_dead_port(bus: Responder) -> None
         leader.close()
 
 
-def test_polling_rate_with_wire_time() -> None:
-    """57600 baud wire time and the servos' return delay: a group read every <= 33 ms (30 Hz).
-
-    The median of 40 reads, not a count over one second: on shared cores a stall of the
-    responder process costs a whole read, and the median is what the bus delivers.
-    """
+def test_reads_with_wire_time() -> None:
+    """With 57600-baud wire time and the servos' return delay on the bus, group reads still
+    return every servo's position. The rate (>= 30 Hz) is a benchmark: `bench/gello.py`."""
     r = Responder("--wire-time")
     gb = GelloBus(r.port)
     try:
         gb.open()
-        dt = []
-        for _ in range(40):
-            t0 = time.perf_counter()
-            gb.read_raw()
-            dt.append(time.perf_counter() - t0)
-        p50 = float(np.median(dt))
-        print(f"gello_read_p50_ms={p50 * 1e3:.1f} gello_poll_hz={1 / p50:.0f}")
-        assert p50 <= 1 / 30
+        r.pose(known_ticks())
+        for _ in range(5):
+            raw = gb.read_raw()
+            assert raw.shape == (8,)
+        np.testing.assert_allclose(raw, known_ticks() * RAD_PER_TICK, atol=1e-9)
     finally:
         gb.close()
         r.kill()
