@@ -92,7 +92,8 @@ def test_openpi_client_gets_metadata_chunks_features_and_timing() -> None:
         assert feats["language_mask"].dtype == np.bool_ and feats["layer"] == 1
         assert first["policy_timing"]["infer_ms"] > 0 and "prev_total_ms" not in first["server_timing"]
         second = client.infer(droid_request())
-        assert second["server_timing"]["prev_total_ms"] >= second["server_timing"]["infer_ms"] * 0
+        # prev_total_ms: the whole previous request on the server, its inference included
+        assert second["server_timing"]["prev_total_ms"] >= first["server_timing"]["infer_ms"]
         assert second["server_timing"]["infer_ms"] >= second["policy_timing"]["infer_ms"]
         with pytest.raises(RuntimeError, match="bad request: request: key 'prompt' missing"):
             client.infer({"observation/joint_position": np.zeros(7),
