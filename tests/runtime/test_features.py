@@ -316,8 +316,7 @@ def test_recorded_features_are_the_online_taps_and_extraction_matches(tmp_path: 
 @pytest.mark.slow
 def test_assisted_episode_on_the_estimator_hands_off_and_records_the_intervention(
         tmp_path: Path, vla: Path) -> None:
-    # Calibrated so every step reads p < tau. The trigger acts from step 45 on: earlier, one
-    # alert step is already over the session's help budget (20 % of the steps so far).
+    # Calibrated so every step reads p < tau; the trigger acts from step 45 on.
     est = tiny_estimator(tmp_path / "e.safetensors", online=PlattParams(a=1.0, b=-4.0))
     result, _, root = _episode(tmp_path, vla, estimator=est, time_limit_s=8.0, min_step=45)
     notes = result.notes["assist"]
@@ -329,8 +328,12 @@ def test_assisted_episode_on_the_estimator_hands_off_and_records_the_interventio
     assert states[:5] == ["alert", "engaging", "teleop", "returning", "autonomous"], notes["events"]
     cols = DatasetReader(root).read_steps(0)
     teleop = cols["supervisor_state"] == "teleop"
-    # Bounded: K = 4 chunks of 8 steps per handoff, every one recorded as an intervention.
-    assert notes["teleop_steps"] == 32 * notes["handoffs"] == int(teleop.sum())
+    # Bounded: K = 4 chunks of 8 steps per handoff (a later one may be cut by the episode's
+    # end), every one recorded as an intervention.
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], teleop.astype(np.int8), [0]])))
+    runs = (edges[1::2] - edges[::2]).tolist()
+    assert runs[0] == 32 and all(r <= 32 for r in runs) and len(runs) <= notes["handoffs"]
+    assert notes["teleop_steps"] == int(teleop.sum())
     np.testing.assert_array_equal(cols["intervention"], cols["command_source"] == "teleop")
     assert cols["intervention"][teleop].all() and not cols["intervention"][~teleop].any()
     assert np.isfinite(cols["features.visual"]).all()
