@@ -141,8 +141,8 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
     tasks: list[str] = []
     total = 0
     fix = {Path(c).resolve() for c in corrections}
-    for root in [*roots, *(c for c in corrections if Path(c).resolve() not in
-                            {Path(r).resolve() for r in roots})]:
+    plain = [r for r in roots if Path(r).resolve() not in fix]
+    for root in [*plain, *corrections]:
         info_path = root / "meta" / "info.json"
         if not info_path.is_file():
             raise DemoFormatError(f"{info_path}: field '<file>': missing (not a dataset?)")

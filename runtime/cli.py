@@ -254,7 +254,8 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
         raise
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
                        clock=stack.clock, env=stack.env, config=loop_cfg, sinks=sinks,
-                       hooks=hooks, record_images=args.record is not None or args.ros)
+                       hooks=hooks, record_images=args.record is not None
+                       or any(getattr(sk, "publishes_images", False) for sk in sinks))
     try:
         return await _episodes(args, task, robot, loop, labeller, control, console)
     finally:

@@ -13,7 +13,6 @@ from states the policy itself reached: HG-DAgger's corrective data, which
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,9 +55,8 @@ class JudgedPolicy:
         a, b = out.actions[:n], ref[:n]
         dev = float(np.max(np.abs(a[:, :7] - b[:, :7])))
         grip = bool(np.any((a[:, 7] > 0.5) != (b[:, 7] > 0.5)))
-        fields = {f.name: getattr(out, f.name) for f in dataclasses.fields(out)
-                  if f.name in ("actions", "features")}
-        return JudgedOutput(**fields, deviation_rad=dev, gripper_disagrees=grip)
+        return JudgedOutput(actions=out.actions, features=out.features, deviation_rad=dev,
+                            gripper_disagrees=grip)
 
 
 class ExpertAgreement:

@@ -139,6 +139,11 @@ class RosBridge:
 
     # --- StepSink (control thread) -----------------------------------------------------
 
+    @property
+    def publishes_images(self) -> bool:
+        """Whether the loop must read the camera every cycle for this bridge (a camera topic)."""
+        return self.config.camera is not None
+
     def start_episode(self, spec: EpisodeSpec) -> None:
         self._episode, self._last_state = spec.index, ""
 

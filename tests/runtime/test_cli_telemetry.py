@@ -22,7 +22,7 @@ def test_flag_combinations_are_checked_before_anything_starts() -> None:
 
 
 @pytest.mark.slow
-def test_station_sees_an_assisted_episode(tmp_path: object) -> None:
+def test_station_sees_an_assisted_episode() -> None:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     rc: list[int] = []

@@ -217,6 +217,7 @@ def test_full_queue_drops_oldest_and_never_blocks(robot: RobotDescription) -> No
     """A stalled publisher (DDS blocked) fills the queue: the loop's step() still returns."""
     cfg = RosBridgeConfig(domain_id=DOMAIN, camera=None, queue_steps=4)
     with RosBridge(cfg, robot) as bridge:
+        assert not bridge.publishes_images  # no camera topic: no rendering for it
         release, entered = threading.Event(), threading.Event()
         real = bridge._pub_js.publish
 
@@ -238,6 +239,7 @@ def test_full_queue_drops_oldest_and_never_blocks(robot: RobotDescription) -> No
 
 def test_missing_camera_image_is_counted_not_raised(robot: RobotDescription) -> None:
     with RosBridge(RosBridgeConfig(domain_id=DOMAIN), robot) as bridge:
+        assert bridge.publishes_images  # the loop reads the camera for it
         bridge.step(record(0, image=False))
         assert bridge.flush()
         rep = bridge.report()
