@@ -26,8 +26,8 @@ from rich.progress import Progress
 from vlaconf.policies.base import Observation
 from vlaconf.policies.builtin_vla import BuiltinVLA
 from vlaconf.policies.vla_checkpoint import VLACheckpoint, load
-from vlaconf.policies.vla_data import Normaliser
 from vlaconf.policies.vla_model import VLAConfig, VLAModel
+from vlaconf.policies.vla_targets import Normaliser
 from vlaconf.policies.vla_vocab import Vocab
 
 

@@ -23,6 +23,7 @@ from vlaconf.confidence.tap import FeatureTap
 from .base import Observation, PolicyMetadata, PolicyOutput
 from .vla_checkpoint import VLACheckpoint, load
 from .vla_data import resize
+from .vla_kinematics import TcpKinematics
 
 
 class BuiltinVLA:
@@ -43,6 +44,7 @@ class BuiltinVLA:
         self._gen = torch.Generator().manual_seed(0)
         self._words = torch.zeros(1, self.cfg.max_words, dtype=torch.int64)
         self._mask = torch.zeros(1, self.cfg.max_words, dtype=torch.bool)
+        self._kin = kinematics(self.ckpt.robot) if self.cfg.action_space == "tcp_delta" else None
         self.reset(instruction="", seed=0)
 
     @property
@@ -71,14 +73,32 @@ class BuiltinVLA:
     @torch.inference_mode()
     def infer(self, obs: Observation) -> PolicyOutput:
         """actions (H, 8): absolute joint targets [rad] and gripper closure in [0, 1],
-        clipped to the demos' joint range (plus a 0.05 rad margin)."""
+        clipped to the demos' joint range (plus a 0.05 rad margin). A tcp_delta model's
+        chunk (TCP motions from the observed pose) goes through IK first."""
         state = obs.state
-        s = torch.from_numpy(self.ckpt.norm.norm_state(state))[None]
+        norm = self.ckpt.norm
+        if self._kin is None:
+            feats = state.astype(np.float32)
+        else:
+            pos, rot = self._kin.poses(state[:7])
+            feats = self._kin.state_features(state, pos, rot)[0]
+        s = torch.from_numpy(norm.norm_state(feats))[None]
         out = self.model.trunk(self._image(obs), self._words, self._mask, s)
-        normed = self.model.sample(out.context, self.flow_steps, generator=self._gen)
-        actions = self.ckpt.norm.absolute(normed[0].numpy(), state)
+        normed = self.model.sample(out.context, self.flow_steps, generator=self._gen)[0].numpy()
+        if self._kin is None:
+            actions = norm.absolute(normed, state)
+        else:
+            actions = norm.clip(self._kin.to_joints(state[:7], norm.denorm_actions(normed)))
         tap = FeatureTap(visual=out.visual[0].float().numpy().copy(), visual_mask=None,
                          language=out.language[0].float().numpy().copy(),
                          language_mask=out.language_mask[0].numpy().copy(),
                          layer=self.cfg.tap_layer)
         return PolicyOutput(actions=actions, features=tap)
+
+
+def kinematics(robot: str) -> TcpKinematics:
+    """The TCP kinematics of a robot config name (the checkpoint's `robot`)."""
+    from vlaconf.drivers.description import load_robot
+
+    desc = load_robot(robot)
+    return TcpKinematics(desc.build_pinocchio(), desc.tcp_frame, rest=np.asarray(desc.home))

@@ -4,8 +4,8 @@ Header (JSON string under metadata key "vlaconf"):
   format: "vlaconf-vla"; format_version: 1; model: every `VLAConfig` field;
   vocab: the word list (ids in order); normalisation: `Normaliser` fields;
   camera: the dataset video key the model was trained on; record_size: [W, H] frames were
-  stored at before the resize to image_size; control_hz; train: provenance (command, seed,
-  demos, steps, samples, minutes).
+  stored at before the resize to image_size; control_hz; robot: the demos' robot_type
+  (default "fr3"); train: provenance (command, seed, demos, steps, samples, minutes).
 Tensors: the `VLAModel` state dict (float32).
 Training state for `--resume` lives beside it in `<ckpt>.train.safetensors` (AdamW moments
 under "exp_avg/<param>", "exp_avg_sq/<param>", header {"step", "samples", "elapsed_s"}).
@@ -23,8 +23,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from .vla_data import Normaliser
 from .vla_model import VLAConfig, VLAModel
+from .vla_targets import Normaliser
 from .vla_vocab import Vocab
 
 FORMAT = "vlaconf-vla"
@@ -45,6 +45,8 @@ class VLACheckpoint:
     record_size: tuple[int, int]
     control_hz: float
     train: dict[str, Any] = field(default_factory=dict)
+    # The demos' robot_type: the arm whose kinematics a tcp_delta model's chunks need.
+    robot: str = "fr3"
 
 
 def save(ckpt: VLACheckpoint, path: str | Path) -> None:
@@ -54,7 +56,7 @@ def save(ckpt: VLACheckpoint, path: str | Path) -> None:
               "model": ckpt.model.cfg.to_json(), "vocab": ckpt.vocab.words,
               "normalisation": ckpt.norm.to_json(), "camera": ckpt.camera,
               "record_size": list(ckpt.record_size), "control_hz": ckpt.control_hz,
-              "train": ckpt.train}
+              "robot": ckpt.robot, "train": ckpt.train}
     state = {k: v.detach().float().contiguous().clone()
              for k, v in ckpt.model.state_dict().items()}
     tmp = path.with_name(path.name + ".tmp")
@@ -111,7 +113,8 @@ def load(path: str | Path) -> VLACheckpoint:
         raise VLACheckpointError(f"{path}: field 'vocab': {len(vocab)} words, model.vocab_size "
                                  f"is {cfg.vocab_size}")
     try:
-        norm = Normaliser.from_json(_need(header, "normalisation", path), cfg.chunk)
+        norm = Normaliser.from_json(_need(header, "normalisation", path), cfg.chunk,
+                                    state_dim=cfg.state_dim, action_dim=cfg.action_dim)
     except ValueError as exc:
         raise VLACheckpointError(f"{path}: {exc}") from exc
     record = _need(header, "record_size", path)
@@ -136,7 +139,8 @@ def load(path: str | Path) -> VLACheckpoint:
                          camera=str(_need(header, "camera", path)),
                          record_size=(int(record[0]), int(record[1])),
                          control_hz=float(_need(header, "control_hz", path)),
-                         train=dict(header.get("train", {})))
+                         train=dict(header.get("train", {})),
+                         robot=str(header.get("robot", "fr3")))
 
 
 def train_state_path(path: str | Path) -> Path:

@@ -43,6 +43,14 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--tap-layer", type=int, default=None, help="trunk layer of the FeatureTap")
     t.add_argument("--max-episodes", type=int, default=None, help="use at most N episodes")
     t.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    t.add_argument("--action-space", choices=("joint_delta", "tcp_delta"), default=None,
+                   help="chunk targets: joint deltas or TCP motions (docs/policy.md)")
+    t.add_argument("--image-size", type=int, choices=(64, 128), default=None,
+                   help="model input [px]; 128 uses 16 px patches (64 tokens either way)")
+    t.add_argument("--aux-points", type=int, default=None,
+                   help="task key points the keypoints learn to locate (auxiliary loss, 0-4)")
+    t.add_argument("--flow-samples", type=int, default=None,
+                   help="flow-matching draws per sample and trunk pass")
     i = sub.add_parser("info", help="print a checkpoint's header")
     i.add_argument("checkpoint", type=Path)
     s = sub.add_parser("serve", help="serve a checkpoint over openpi's websocket protocol")
@@ -52,6 +60,23 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--flow-steps", type=int, default=10, help="Euler steps per chunk")
     s.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     return p
+
+
+def _model_config(args: argparse.Namespace) -> VLAConfig:
+    kw: dict[str, object] = {}
+    if args.tap_layer is not None:
+        kw["tap_layer"] = args.tap_layer
+    if args.action_space is not None:
+        kw["action_space"] = args.action_space
+    if args.aux_points is not None:
+        if not 0 <= args.aux_points <= 4:
+            raise ValueError(f"--aux-points must be in 0..4, got {args.aux_points}")
+        kw["aux_points"] = args.aux_points
+    if args.image_size == 128:
+        kw.update(image_size=128, patch=16, stem_channels=(32, 64, 64))
+    elif args.image_size == 64:
+        kw.update(image_size=64, patch=8, stem_channels=(32, 64))
+    return replace(VLAConfig(), **kw)  # type: ignore[arg-type]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,11 +100,11 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.threads is not None:
             torch.set_num_threads(args.threads)
-        model = VLAConfig() if args.tap_layer is None else replace(VLAConfig(),
-                                                                   tap_layer=args.tap_layer)
         cfg = TrainConfig(minutes=args.minutes, max_steps=args.max_steps, batch=args.batch,
                           lr=args.lr, bf16=not args.no_bf16, seed=args.seed,
-                          max_episodes=args.max_episodes, model=model)
+                          max_episodes=args.max_episodes, model=_model_config(args))
+        if args.flow_samples is not None:
+            cfg = replace(cfg, flow_samples=args.flow_samples)
         command = shlex.join(["vlaconf-policy", *(sys.argv[1:] if argv is None else argv)])
         res = train(list(args.demos), args.out, cfg, resume=args.resume, command=command,
                     corrections=list(args.corrections))

@@ -8,9 +8,8 @@ S x S (INTER_AREA) once at load time and kept as uint8 in memory
 Rows from the first non-finite state or action on (the final 'hold' row of a recording
 has a NaN action) are dropped. Targets: for the observation at step i, the chunk rows
 k = 0..H-1 are the recorded actions at steps i + k (the last action repeated past the episode end, flagged
-invalid). Joint columns are stored relative to the observed joints q_i (delta, rad),
-the gripper column as is (closure in [0, 1]); everything is then normalised per
-(row, column) with the statistics kept in `Normaliser`.
+invalid); `vla_targets` turns them into the model's chunk targets. Recordings with an
+`observation.environment_state` column (sim demos) also give the task key points.
 """
 
 from __future__ import annotations
@@ -25,11 +24,10 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 import pyarrow.parquet as pq
-import torch
-
-from .vla_vocab import Vocab
 
 SCENE_KEY = "observation.images.scene"
+ENV_KEY = "observation.environment_state"
+ENV_SIZE = 12  # vlaconf.sim.key_points.SIZE: 4 key points x (x, y, z)
 F32 = npt.NDArray[np.float32]
 
 
@@ -51,7 +49,9 @@ class DemoSet:
 
     frames (N, S, S, 3) uint8; state (N, 8) f32 [rad x7, m]; action (N, 8) f32 absolute
     [rad x7, closure]; episode_end (N,) int64: exclusive end index of the step's episode;
-    instruction (N,) index into `instructions`; tasks: task name per episode.
+    instruction (N,) index into `instructions`; tasks: task name per episode;
+    env (N, 12) f32 task key points [m] (NaN where a recording has none, e.g. corrections);
+    robot: the datasets' robot_type (one per DemoSet).
     """
 
     frames: npt.NDArray[np.uint8]
@@ -61,6 +61,12 @@ class DemoSet:
     instruction: npt.NDArray[np.int64]
     instructions: list[str]
     tasks: list[str]
+    env: F32 | None = None
+    robot: str = "fr3"
+
+    def __post_init__(self) -> None:
+        if self.env is None:
+            self.env = np.full((len(self.state), ENV_SIZE), np.nan, np.float32)
 
     def __len__(self) -> int:
         return len(self.state)
@@ -97,8 +103,9 @@ def _runs(flags: npt.NDArray[np.bool_], min_len: int = 2) -> list[tuple[int, int
 
 def _read_episode(root: Path, info: dict[str, Any], index: int, length: int, camera: str,
                   image_size: int, corrections: bool
-                  ) -> tuple[F32, F32, npt.NDArray[np.uint8], list[tuple[int, int]]]:
-    """One episode's state, action, frames and the [start, end) row ranges to train on."""
+                  ) -> tuple[F32, F32, F32, npt.NDArray[np.uint8], list[tuple[int, int]]]:
+    """One episode's state, action, key points (NaN if not recorded), frames and the
+    [start, end) row ranges to train on."""
     chunk, file = index // info["chunks_size"], index % info["chunks_size"]
     data_path = root / info["data_path"].format(chunk_index=chunk, file_index=file)
     video_path = root / info["video_path"].format(video_key=camera, chunk_index=chunk,
@@ -108,9 +115,13 @@ def _read_episode(root: Path, info: dict[str, Any], index: int, length: int, cam
     for name in columns:
         if name not in have:
             raise DemoFormatError(f"{data_path}: field {name!r}: column missing")
+    if ENV_KEY in have:
+        columns.append(ENV_KEY)
     steps = pq.read_table(data_path, columns=columns)
     s = np.asarray(steps.column("observation.state").to_pylist(), np.float32)
     a = np.asarray(steps.column("action").to_pylist(), np.float32)
+    e = (np.asarray(steps.column(ENV_KEY).to_pylist(), np.float32) if ENV_KEY in have
+         else np.full((len(s), ENV_SIZE), np.nan, np.float32))
     f = _decode(video_path, image_size)
     if not (len(s) == len(a) == len(f) == length):
         raise DemoFormatError(f"{data_path}: field '<rows>': {len(s)} steps, "
@@ -124,7 +135,7 @@ def _read_episode(root: Path, info: dict[str, Any], index: int, length: int, cam
         ranges = _runs(flags)
     else:
         ranges = [(0, n)] if n >= 2 else []
-    return s, a, f, ranges
+    return s, a, e, f, ranges
 
 
 def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
@@ -136,7 +147,8 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
     as an episode of its own, whatever the episode's outcome: the expert's commands
     from states the policy itself reached.
     """
-    frames, states, actions, ends, instr = [], [], [], [], []
+    frames, states, actions, envs, ends, instr = [], [], [], [], [], []
+    robots: set[str] = set()
     instructions: list[str] = []
     tasks: list[str] = []
     total = 0
@@ -147,6 +159,7 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
         if not info_path.is_file():
             raise DemoFormatError(f"{info_path}: field '<file>': missing (not a dataset?)")
         info = json.loads(info_path.read_text())
+        robots.add(str(info.get("robot_type", "fr3")))
         if camera not in info.get("features", {}):
             raise DemoFormatError(f"{info_path}: field 'features.{camera}': missing")
         is_fix = Path(root).resolve() in fix
@@ -162,7 +175,7 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
                     continue
                 if max_episodes is not None and len(tasks) >= max_episodes:
                     break
-                s, a, f, ranges = _read_episode(root, info, index, length, camera, image_size,
+                s, a, e, f, ranges = _read_episode(root, info, index, length, camera, image_size,
                                                 is_fix)
                 if text not in instructions:
                     instructions.append(text)
@@ -171,110 +184,17 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
                     frames.append(f[lo:hi])
                     states.append(s[lo:hi])
                     actions.append(a[lo:hi])
+                    envs.append(e[lo:hi])
                     ends.append(np.full(hi - lo, total, np.int64))
                     instr.append(np.full(hi - lo, instructions.index(text), np.int64))
                     tasks.append(task)
+    if len(robots) > 1:
+        raise DemoFormatError(f"{', '.join(map(str, roots))}: field 'robot_type': datasets of "
+                              f"several robots {sorted(robots)}; train one robot at a time")
     if not tasks:
         raise DemoFormatError(f"{', '.join(map(str, roots))}: field 'episodes': no usable "
                               "episode (successful and not interrupted)")
     return DemoSet(frames=np.concatenate(frames), state=np.concatenate(states),
                    action=np.concatenate(actions), episode_end=np.concatenate(ends),
-                   instruction=np.concatenate(instr), instructions=instructions, tasks=tasks)
-
-
-@dataclass(frozen=True)
-class Normaliser:
-    """state_mean/std (8,); action_mean/std (H, 8) of the chunk targets (joint deltas,
-    gripper absolute); action_low/high (8,) absolute bounds the policy clips to."""
-
-    state_mean: F32
-    state_std: F32
-    action_mean: F32
-    action_std: F32
-    action_low: F32
-    action_high: F32
-
-    @classmethod
-    def fit(cls, demos: DemoSet, horizon: int, margin: float = 0.05) -> Normaliser:
-        idx, _ = demos.chunk_indices(horizon)
-        target = chunk_targets(demos.state, demos.action[idx])
-        low = demos.action.min(0) - margin
-        high = demos.action.max(0) + margin
-        low[7], high[7] = 0.0, 1.0
-        return cls(state_mean=demos.state.mean(0), state_std=demos.state.std(0) + 1e-3,
-                   action_mean=target.mean(0), action_std=target.std(0) + 1e-3,
-                   action_low=low.astype(np.float32), action_high=high.astype(np.float32))
-
-    def to_json(self) -> dict[str, Any]:
-        return {k: np.asarray(getattr(self, k)).tolist() for k in self.__dataclass_fields__}
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any], horizon: int) -> Normaliser:
-        shapes = {"state_mean": (8,), "state_std": (8,), "action_mean": (horizon, 8),
-                  "action_std": (horizon, 8), "action_low": (8,), "action_high": (8,)}
-        out = {}
-        for name, shape in shapes.items():
-            if name not in d:
-                raise ValueError(f"field 'normalisation.{name}': missing")
-            arr = np.asarray(d[name], dtype=np.float32)
-            if arr.shape != shape or not np.isfinite(arr).all():
-                raise ValueError(f"field 'normalisation.{name}': shape {arr.shape} "
-                                 f"(want {shape}) or non-finite values")
-            out[name] = arr
-        return cls(**out)
-
-    def norm_state(self, state: F32) -> F32:
-        out: F32 = ((state - self.state_mean) / self.state_std).astype(np.float32)
-        return out
-
-    def norm_actions(self, target: F32) -> F32:
-        out: F32 = ((target - self.action_mean) / self.action_std).astype(np.float32)
-        return out
-
-    def absolute(self, normed: F32, state: F32) -> npt.NDArray[np.float64]:
-        """(..., H, 8) normalised chunk + (..., 8) observed state -> absolute, clipped."""
-        target = normed * self.action_std + self.action_mean
-        out = target.astype(np.float64)
-        out[..., :7] += state[..., None, :7]
-        return np.clip(out, self.action_low, self.action_high)
-
-
-def chunk_targets(state: F32, chunk: F32) -> F32:
-    """state (N, 8), absolute chunk (N, H, 8) -> targets: joint deltas, gripper as is."""
-    out = chunk.copy()
-    out[..., :7] -= state[:, None, :7]
-    return out
-
-
-class Batcher:
-    """Turns step indices into model tensors (see `VLAModel.loss` for the shapes)."""
-
-    def __init__(self, demos: DemoSet, norm: Normaliser, vocab: Vocab, *, horizon: int,
-                 max_words: int, shift: int = 4):
-        self.demos, self.norm, self.horizon, self.shift = demos, norm, horizon, shift
-        self.chunk_idx, self.valid = demos.chunk_indices(horizon)
-        enc = [vocab.encode(t, max_words) for t in demos.instructions]
-        self.words = np.stack([e[0] for e in enc])
-        self.word_mask = np.stack([e[1] for e in enc])
-
-    def batch(self, idx: npt.NDArray[np.int64], rng: np.random.Generator | None
-              ) -> dict[str, torch.Tensor]:
-        """rng given: random +-`shift` pixel translation per sample (edge padding)."""
-        d = self.demos
-        img = d.frames[idx]
-        if rng is not None and self.shift:
-            s, n = self.shift, img.shape[1]
-            padded = np.pad(img, ((0, 0), (s, s), (s, s), (0, 0)), mode="edge")
-            off = rng.integers(0, 2 * s + 1, size=(len(idx), 2))
-            img = np.stack([p[y: y + n, x: x + n] for p, (y, x) in zip(padded, off, strict=True)])
-        state = d.state[idx]
-        target = chunk_targets(state, d.action[self.chunk_idx[idx]])
-        ins = d.instruction[idx]
-        return {
-            "image": torch.from_numpy(img).permute(0, 3, 1, 2).float().div_(255.0),
-            "words": torch.from_numpy(self.words[ins]),
-            "word_mask": torch.from_numpy(self.word_mask[ins]),
-            "state": torch.from_numpy(self.norm.norm_state(state)),
-            "actions": torch.from_numpy(self.norm.norm_actions(target)),
-            "action_valid": torch.from_numpy(self.valid[idx]),
-        }
+                   instruction=np.concatenate(instr), instructions=instructions, tasks=tasks,
+                   env=np.concatenate(envs), robot=robots.pop())

@@ -26,8 +26,9 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-STATE_DIM = 8
+STATE_DIM = 8  # joint_delta action space: q1..q7, gripper width
 ACTION_DIM = 8
+ACTION_SPACES = ("joint_delta", "tcp_delta")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -57,8 +58,18 @@ class VLAConfig:
     # mean-pooled tokens alone could not place the gripper on a 7 cm cup from a few
     # thousand demo frames (2 % success). They enter the head's context only.
     keypoints: int = 32
+    # "tcp_delta" (v3): proprio adds the TCP pose and chunks are TCP motions relative to it
+    # (`vla_kinematics`); "joint_delta" (v2): joint states, joint-delta chunks.
+    action_space: str = "joint_delta"
+    # Task key points the first keypoints are trained to locate (auxiliary loss from the
+    # demos' observation.environment_state; 0 = off). Unused at inference.
+    aux_points: int = 0
 
     def __post_init__(self) -> None:
+        if self.action_space not in ACTION_SPACES:
+            raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {self.action_space!r}")
+        if self.aux_points and not self.keypoints:
+            raise ValueError("aux_points needs keypoints > 0 (the auxiliary head reads them)")
         if self.patch not in (8, 16):
             raise ValueError(f"patch must be 8 or 16, got {self.patch}")
         if self.image_size % self.patch:
@@ -71,6 +82,15 @@ class VLAConfig:
             raise ValueError(f"tap_layer {self.tap_layer} not in 0..{self.n_layers}")
         if self.d_model % self.n_heads:
             raise ValueError("d_model must be divisible by n_heads")
+
+    @property
+    def state_dim(self) -> int:
+        return 17 if self.action_space == "tcp_delta" else STATE_DIM
+
+    @property
+    def action_dim(self) -> int:
+        """Columns of a chunk row: 7 (TCP motion + closure) or 8 (joint deltas + closure)."""
+        return 7 if self.action_space == "tcp_delta" else ACTION_DIM
 
     @property
     def n_visual(self) -> int:
@@ -103,6 +123,7 @@ class TrunkOutput:
     visual: Tensor
     language: Tensor
     language_mask: Tensor
+    keypoint_xy: Tensor | None = None  # (B, 2K) in [-1, 1]; None without keypoints
 
 
 def _time_embedding(t: Tensor, dim: int) -> Tensor:
@@ -138,14 +159,14 @@ class VLAModel(nn.Module):
         self.visual_pos = nn.Parameter(torch.randn(1, cfg.n_visual, d) * 0.02)
         self.word_emb = nn.Embedding(cfg.vocab_size, d)
         self.word_pos = nn.Parameter(torch.randn(1, cfg.max_words, d) * 0.02)
-        self.proprio = nn.Linear(STATE_DIM, d)
+        self.proprio = nn.Linear(cfg.state_dim, d)
         self.type_emb = nn.Parameter(torch.randn(3, d) * 0.02)
         self.layers = nn.ModuleList(
             nn.TransformerEncoderLayer(d, cfg.n_heads, d * cfg.ff_mult, cfg.dropout,
                                        activation="gelu", batch_first=True, norm_first=True)
             for _ in range(cfg.n_layers))
         self.final_norm = nn.LayerNorm(d)
-        flat = cfg.chunk * ACTION_DIM
+        flat = cfg.chunk * cfg.action_dim
         head: list[nn.Module] = []
         width = flat + cfg.time_dim + self.context_dim
         for _ in range(cfg.head_layers - 1):
@@ -153,23 +174,24 @@ class VLAModel(nn.Module):
             width = cfg.head_hidden
         head.append(nn.Linear(width, flat))
         self.head = nn.Sequential(*head)
+        # Auxiliary: normalised key-point positions from the keypoint coordinates.
+        self.aux_head = (nn.Sequential(nn.Linear(2 * k, 256), nn.GELU(), nn.Linear(256, 3 * cfg.aux_points))
+                         if cfg.aux_points else None)
 
     @property
     def context_dim(self) -> int:
         return (3 if self.cfg.keypoints else 2) * self.cfg.d_model
 
-    def _keypoints(self, fine: Tensor) -> Tensor:
-        """(B, C, S/2, S/2) stride-2 features -> (B, D) embedding of the K expected (x, y)
-        in [-1, 1] image coordinates of a softmax over each keypoint map."""
+    def _keypoint_xy(self, fine: Tensor) -> Tensor:
+        """(B, C, S/2, S/2) stride-2 features -> (B, 2K): the K expected (x, y) in [-1, 1]
+        image coordinates of a softmax over each keypoint map."""
         assert self.keypoint_maps is not None and self.keypoint_proj is not None
         maps = self.keypoint_maps(fine).float()
         b, k, h, w = maps.shape
         prob = torch.softmax(maps.flatten(2), dim=-1).view(b, k, h, w)
         grid = self._grid
         assert isinstance(grid, Tensor)
-        xy = torch.cat([(prob.sum(2) * grid).sum(-1), (prob.sum(3) * grid).sum(-1)], dim=-1)
-        out: Tensor = self.keypoint_proj(xy.to(fine.dtype))
-        return out
+        return torch.cat([(prob.sum(2) * grid).sum(-1), (prob.sum(3) * grid).sum(-1)], dim=-1)
 
     def trunk(self, image: Tensor, words: Tensor, word_mask: Tensor, state: Tensor) -> TrunkOutput:
         """image (B, 3, S, S) float in [0, 1]; words (B, W) int64; word_mask (B, W) bool;
@@ -192,41 +214,58 @@ class VLAModel(nn.Module):
                 tapped = x
         x = self.final_norm(x)
         parts = [x[:, :nv].mean(dim=1), x[:, -1]]
+        xy = None
         if self.cfg.keypoints:
-            parts.append(self._keypoints(fine).to(x.dtype))
+            assert self.keypoint_proj is not None
+            xy = self._keypoint_xy(fine)
+            parts.append(self.keypoint_proj(xy.to(fine.dtype)).to(x.dtype))
         context = torch.cat(parts, dim=-1)
         return TrunkOutput(context=context, visual=tapped[:, :nv],
-                           language=tapped[:, nv: nv + nw], language_mask=word_mask)
+                           language=tapped[:, nv: nv + nw], language_mask=word_mask,
+                           keypoint_xy=xy)
 
     def velocity(self, x_t: Tensor, t: Tensor, context: Tensor) -> Tensor:
-        """x_t (B, H, 8) noisy normalised chunk; t (B,) in [0, 1]; context (B, C) -> (B, H, 8)."""
+        """x_t (B, H, A) noisy normalised chunk; t (B,) in [0, 1]; context (B, C) -> (B, H, A)."""
         b = x_t.shape[0]
         h = torch.cat([x_t.reshape(b, -1), _time_embedding(t, self.cfg.time_dim).to(x_t.dtype),
                        context.to(x_t.dtype)], dim=-1)
         out: Tensor = self.head(h)
-        return out.reshape(b, self.cfg.chunk, ACTION_DIM)
+        return out.reshape(b, self.cfg.chunk, self.cfg.action_dim)
 
     def loss(self, image: Tensor, words: Tensor, word_mask: Tensor, state: Tensor,
-             actions: Tensor, action_valid: Tensor, generator: torch.Generator | None = None
+             actions: Tensor, action_valid: Tensor, generator: torch.Generator | None = None,
+             *, flow_samples: int = 1, env: Tensor | None = None, aux_weight: float = 1.0
              ) -> Tensor:
-        """Flow-matching MSE. actions (B, H, 8) normalised; action_valid (B, H) bool marks
-        rows inside the episode (padding rows past the end are down-weighted, not dropped:
-        they repeat the last action, i.e. 'stay')."""
-        ctx = self.trunk(image, words, word_mask, state).context
-        b = actions.shape[0]
-        noise = torch.randn(actions.shape, generator=generator, device=actions.device)
+        """Flow-matching MSE (+ the auxiliary key-point loss). actions (B, H, A) normalised;
+        action_valid (B, H) bool marks rows inside the episode (padding rows past the end
+        are down-weighted, not dropped: they repeat the last action, i.e. 'stay').
+        flow_samples: (noise, t) draws per sample on one trunk pass (the head is cheap, the
+        trunk is not). env (B, 3 * aux_points) normalised key points, NaN where absent."""
+        out = self.trunk(image, words, word_mask, state)
+        n = max(1, flow_samples)
+        ctx = out.context.repeat(n, 1)
+        target = actions.repeat(n, 1, 1)
+        b = target.shape[0]
+        noise = torch.randn(target.shape, generator=generator, device=actions.device)
         t = torch.rand(b, generator=generator, device=actions.device)
-        x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * actions
-        err = (self.velocity(x_t, t, ctx).float() - (actions - noise)) ** 2
-        weight = torch.where(action_valid, 1.0, 0.5)[:, :, None]
-        return (err * weight).sum() / (weight.sum() * ACTION_DIM)
+        x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * target
+        err = (self.velocity(x_t, t, ctx).float() - (target - noise)) ** 2
+        weight = torch.where(action_valid, 1.0, 0.5).repeat(n, 1)[:, :, None]
+        loss = (err * weight).sum() / (weight.sum() * self.cfg.action_dim)
+        if env is not None and self.aux_head is not None and out.keypoint_xy is not None:
+            pred = self.aux_head(out.keypoint_xy).float()
+            have = torch.isfinite(env)
+            if bool(have.any()):
+                diff = torch.where(have, pred - torch.nan_to_num(env), torch.zeros_like(pred))
+                loss = loss + aux_weight * (diff ** 2).sum() / have.sum()
+        return loss
 
     @torch.no_grad()
     def sample(self, context: Tensor, steps: int, generator: torch.Generator | None = None
                ) -> Tensor:
-        """Integrate the velocity field from noise: context (B, C) -> (B, H, 8) normalised."""
+        """Integrate the velocity field from noise: context (B, C) -> (B, H, A) normalised."""
         b = context.shape[0]
-        x = torch.randn((b, self.cfg.chunk, ACTION_DIM), generator=generator,
+        x = torch.randn((b, self.cfg.chunk, self.cfg.action_dim), generator=generator,
                         device=context.device)
         dt = 1.0 / steps
         for k in range(steps):

@@ -19,8 +19,10 @@ import torch
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from . import vla_checkpoint as ck
-from .vla_data import SCENE_KEY, Batcher, Normaliser, load_demos
+from .vla_data import SCENE_KEY, load_demos
+from .vla_kinematics import TcpKinematics
 from .vla_model import VLAConfig, VLAModel
+from .vla_targets import Batcher, ChunkSpace, Normaliser
 from .vla_vocab import Vocab
 
 
@@ -42,6 +44,10 @@ class TrainConfig:
     weight_decay: float = 1e-4
     warmup_steps: int = 100
     bf16: bool = True
+    # (noise, t) draws per sample on one trunk pass: the MLP head costs a few per cent of
+    # the trunk, so 4 draws give the head 4x the flow-matching signal at ~10 % more time.
+    flow_samples: int = 4
+    aux_weight: float = 1.0  # auxiliary key-point loss (models with aux_points > 0)
     seed: int = 0
     save_every_s: float = 120.0
     camera: str = SCENE_KEY
@@ -73,6 +79,14 @@ def _lr(step: int, cfg: TrainConfig, frac: float) -> float:
     return cfg.lr * warm * (cfg.final_lr_frac + (1.0 - cfg.final_lr_frac) * cos)
 
 
+def _kinematics(mcfg: VLAConfig, robot: str) -> TcpKinematics | None:
+    if mcfg.action_space != "tcp_delta":
+        return None
+    from .builtin_vla import kinematics
+
+    return kinematics(robot)
+
+
 def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = False,
           command: str = "", corrections: list[Path] | None = None) -> TrainResult:
     """Train on every usable episode under `demo_dirs` and the intervention runs of the
@@ -93,7 +107,9 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
         mcfg = cfg.model if len(vocab) <= cfg.model.vocab_size else replace(
             cfg.model, vocab_size=len(vocab))
         model = VLAModel(mcfg)
-        norm = Normaliser.fit(demos, mcfg.chunk)
+    space = ChunkSpace(demos, model.cfg.chunk, _kinematics(model.cfg, demos.robot))
+    if not resume or not out.is_file():
+        norm = Normaliser.fit(demos, model.cfg.chunk, space=space)
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     progress: dict[str, Any] = {"step": 0, "samples": 0, "elapsed_s": 0.0}
@@ -101,7 +117,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
         progress.update(ck.load_train_state(out, opt, model))
     step0, samples0 = int(progress["step"]), int(progress["samples"])
     batcher = Batcher(demos, norm, vocab, horizon=model.cfg.chunk, max_words=model.cfg.max_words,
-                      shift=cfg.shift_px)
+                      shift=cfg.shift_px, space=space, aux_points=model.cfg.aux_points)
     rng = np.random.default_rng(cfg.seed + step0)
     gen = torch.Generator().manual_seed(cfg.seed + step0)
     history = [*provenance.get("history", []), {"command": command, "from_step": step0}]
@@ -109,14 +125,15 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "demos": [str(d) for d in demo_dirs],
                        "corrections": [str(d) for d in fixes], "episodes": len(demos.tasks),
                        "steps_in_demos": len(demos), "tasks": sorted(set(demos.tasks)),
-                       "batch": cfg.batch, "lr": cfg.lr, "bf16": cfg.bf16})
+                       "batch": cfg.batch, "lr": cfg.lr, "bf16": cfg.bf16,
+                       "flow_samples": cfg.flow_samples, "aux_weight": cfg.aux_weight})
 
     def checkpoint(step: int, elapsed: float) -> None:
         provenance.update({"train_steps": step, "train_samples": samples0 + (step - step0)
                            * cfg.batch, "train_minutes": round(elapsed / 60, 2)})
         ck.save(ck.VLACheckpoint(model=model, vocab=vocab, norm=norm, camera=cfg.camera,
                                  record_size=cfg.record_size, control_hz=cfg.control_hz,
-                                 train=provenance), out)
+                                 train=provenance, robot=demos.robot), out)
         ck.save_train_state(out, opt, model, {"step": step, "samples": provenance[
             "train_samples"], "elapsed_s": elapsed})
 
@@ -141,7 +158,9 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                 g["lr"] = _lr(step, cfg, frac)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss = model.loss(b["image"], b["words"], b["word_mask"], b["state"],
-                                  b["actions"], b["action_valid"], generator=gen)
+                                  b["actions"], b["action_valid"], generator=gen,
+                                  flow_samples=cfg.flow_samples, env=b.get("env"),
+                                  aux_weight=cfg.aux_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()  # type: ignore[no-untyped-call]
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

@@ -25,8 +25,10 @@ import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from vlaconf.runtime.dataset_reader import DatasetReader
+from vlaconf.runtime.dataset_schema import ENVIRONMENT_STATE, base_schema
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
 from vlaconf.runtime.recorder import EpisodeRecorder
+from vlaconf.sim.key_points import environment_state
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -49,6 +51,7 @@ class _Buffer:
 
     def step(self, record: StepRecord) -> None:
         row = EpisodeRecorder.row(record)
+        row[ENVIRONMENT_STATE.name] = environment_state(record.obs.sim_state)
         frames = {c: cv2.resize(record.obs.images[c], (w, h), interpolation=cv2.INTER_AREA)
                   if record.obs.images[c].shape[:2] != (h, w) else record.obs.images[c]
                   for c, (h, w) in self.sizes.items() if c in record.obs.images}
@@ -160,7 +163,8 @@ def collect(job: CollectJob, *, out: Path, episodes: int, seed: int, workers: in
     if not todo:
         return counts
     recorder = EpisodeRecorder.open(out, cameras=record_sizes(task),
-                                    loop=load_loop_config(job.loop_config), robot=job.robot)
+                                    loop=load_loop_config(job.loop_config), robot=job.robot,
+                                    schema=base_schema().with_columns(ENVIRONMENT_STATE))
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("kept {task.fields[kept]}"), TimeRemainingColumn()]
     try:

@@ -188,6 +188,11 @@ def base_schema() -> StepSchema:
 CONFIDENCE = Column(name="confidence", dtype="float32", unit="1",
                     description="estimated probability of task success, NaN when absent")
 
+#: Sim demos only: task key points (`vlaconf.sim.key_points`), for the VLA's auxiliary loss.
+ENVIRONMENT_STATE = Column(name="observation.environment_state", dtype="float32", shape=(12,),
+                           unit="m", description="world (x, y, z) of up to 4 task key points "
+                           "(sim demos only; NaN = no such point), see sim/key_points.py")
+
 #: Supervisor state name per step (a later issue).
 SUPERVISOR_STATE = Column(name="supervisor_state", dtype="string",
                           description="state of the safety supervisor at this step")

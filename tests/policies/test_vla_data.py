@@ -10,7 +10,8 @@ import torch
 
 from vlaconf.policies import vla_checkpoint as ck
 from vlaconf.policies.vla_cli import main
-from vlaconf.policies.vla_data import Batcher, DemoFormatError, Normaliser, load_demos
+from vlaconf.policies.vla_data import DemoFormatError, load_demos
+from vlaconf.policies.vla_targets import Batcher, Normaliser
 from vlaconf.policies.vla_train import TrainConfig, train
 from vlaconf.policies.vla_vocab import Vocab
 from vlaconf.runtime.dataset_schema import VideoKey, base_schema
@@ -81,7 +82,7 @@ def test_targets_round_trip_through_the_normaliser(demo_dir: Path) -> None:
     assert out["image"].shape == (17, 3, 32, 32) and float(out["image"].max()) <= 1.0
     assert out["words"].shape == (17, 6) and bool(out["word_mask"].all())
     back = norm.absolute(out["actions"].numpy(), d.state)
-    np.testing.assert_allclose(back, np.clip(d.action[b.chunk_idx], norm.action_low,
+    np.testing.assert_allclose(back, np.clip(d.action[b.space.chunk_idx], norm.action_low,
                                              norm.action_high), atol=1e-5)
     shifted = b.batch(idx, np.random.default_rng(0))["image"]
     assert shifted.shape == out["image"].shape

@@ -12,8 +12,9 @@ from vlaconf.confidence.tap import FeatureTap
 from vlaconf.policies.base import Observation, Policy
 from vlaconf.policies.builtin_vla import BuiltinVLA
 from vlaconf.policies.vla_checkpoint import VLACheckpoint, save
-from vlaconf.policies.vla_data import DemoSet, Normaliser
+from vlaconf.policies.vla_data import DemoSet
 from vlaconf.policies.vla_model import VLAModel
+from vlaconf.policies.vla_targets import Normaliser
 from vlaconf.policies.vla_vocab import Vocab
 from vlaconf.tests.policies.test_vla_model import TINY
 

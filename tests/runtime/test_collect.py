@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -31,7 +32,12 @@ def test_collect_records_demos_and_resumes(tmp_path: Path, capsys: pytest.Captur
         assert ep.success is True and ep.first_success_step == ep.length - 1
         frames = reader.read_frames(i, "observation.images.scene")
         assert frames.shape == (ep.length, 180, 320, 3)
-        assert reader.read_steps(i)["observation.state"].shape == (ep.length, 8)
+        steps = reader.read_steps(i)
+        assert steps["observation.state"].shape == (ep.length, 8)
+        # The cup's key point (the auxiliary target of the VLA): on the table, then lifted.
+        env = steps["observation.environment_state"]
+        assert env.shape == (ep.length, 12) and np.isnan(env[:, 3:]).all()
+        assert abs(env[0, 2] - 0.045) < 0.005 and env[:, 2].max() > 0.1
     capsys.readouterr()
     # Interrupted or not, a second run keeps what is there and runs only the missing seeds.
     assert main(["collect", "--task", "cup_on_table", "--episodes", "3", "--out", str(out),
