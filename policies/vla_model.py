@@ -8,12 +8,15 @@ Tokens (batch B, width D = `d_model`):
   language: a learned embedding over a word vocabulary (built from the shipped task
     instructions and paraphrases, `vlaconf.policies.vla_vocab`), `max_words` tokens with a
     validity mask (unknown words map to <unk>, padding is masked out of attention);
-  proprio: one token from the normalised state (q1..q7, gripper width).
+  proprio: one token from the normalised state (q1..q7, gripper width; with the
+    tcp_delta action space also the TCP position and rotation, 17 values).
 The trunk is a pre-norm transformer encoder over [visual | language | proprio]; its
 output at `tap_layer` (0 = embeddings, L = last layer) is what `FeatureTap` exposes.
 The action head is an MLP velocity field v(x_t, t | context) over the flattened,
-normalised (H, 8) action chunk (rectified flow: x_t = (1 - t) noise + t x, target
-v = x - noise); sampling integrates N Euler steps from t = 0 (noise) to 1.
+normalised (H, A) action chunk (A = 8 joint deltas + closure, or 7 TCP motion + closure;
+rectified flow: x_t = (1 - t) noise + t x, target v = x - noise); sampling integrates N
+Euler steps from t = 0 (noise) to 1. With `aux_points`, a small head regresses the task's
+key points from the keypoint coordinates during training (an auxiliary loss only).
 """
 
 from __future__ import annotations

@@ -81,7 +81,8 @@ def record_sizes(task: Any) -> dict[str, tuple[int, int]]:
     return sizes
 
 
-def _worker(job: CollectJob, seeds: list[int], out: Any) -> None:
+def _episodes(job: CollectJob, seeds: list[int]) -> Iterator[Finished]:
+    """Run `seeds` in one sim, yielding each episode as it finishes (nothing is held back)."""
     from vlaconf.drivers.description import load_robot
     from vlaconf.runtime.config import load_loop_config
     from vlaconf.runtime.loop import ControlLoop
@@ -101,19 +102,26 @@ def _worker(job: CollectJob, seeds: list[int], out: Any) -> None:
                                instruction=task.instruction_for(seed), start_pose=robot.home,
                                time_limit_s=task.time_limit_s)
             r = asyncio.run(loop.run_episode(spec))
-            out.put(Finished(seed, spec.instruction, r.success, r.first_success_step, r.reason,
-                             list(buffer.steps)))
+            yield Finished(seed, spec.instruction, r.success, r.first_success_step, r.reason,
+                           list(buffer.steps))
     finally:
         loop.close()
         stack.close()
+
+
+def _worker(job: CollectJob, seeds: list[int], out: Any) -> None:
+    try:
+        for fin in _episodes(job, seeds):
+            out.put(fin)
+    finally:
         out.put(None)
 
 
 def _results(job: CollectJob, seeds: list[int], workers: int) -> Iterator[Finished]:
     if workers <= 1:
-        queue: Any = _ListQueue()
-        _worker(job, seeds, queue)
-        yield from (f for f in queue.items if f is not None)
+        # In this process, one episode at a time: each is written before the next runs, so
+        # memory stays at one episode's frames and an interruption keeps what finished.
+        yield from _episodes(job, seeds)
         return
     ctx = mp.get_context("spawn")  # fresh interpreters: no inherited GL or thread state
     q = ctx.Queue(maxsize=4)
@@ -134,14 +142,6 @@ def _results(job: CollectJob, seeds: list[int], workers: int) -> Iterator[Finish
             p.join(timeout=5)
             if p.is_alive():
                 p.terminate()
-
-
-class _ListQueue:
-    def __init__(self) -> None:
-        self.items: list[Finished | None] = []
-
-    def put(self, item: Finished | None) -> None:
-        self.items.append(item)
 
 
 def done_seeds(out: Path) -> set[int]:
