@@ -28,16 +28,21 @@ from .vla_kinematics import TcpKinematics
 
 class BuiltinVLA:
     """checkpoint: path or loaded checkpoint; flow_steps: Euler steps per chunk;
-    threads: torch intra-op threads to set (None = leave torch's setting)."""
+    threads: torch intra-op threads to set (None = leave torch's setting);
+    gripper_threshold: closure above it is sent as 1 (closed), else 0 (None = as sampled)."""
 
     def __init__(self, checkpoint: str | Path | VLACheckpoint, *, flow_steps: int = 10,
-                 threads: int | None = None):
+                 threads: int | None = None, gripper_threshold: float | None = 0.5):
         if flow_steps < 1:
             raise ValueError(f"flow_steps must be >= 1, got {flow_steps}")
         self.ckpt = checkpoint if isinstance(checkpoint, VLACheckpoint) else load(checkpoint)
         self.model = self.ckpt.model.eval()
         self.cfg = self.model.cfg
         self.flow_steps = flow_steps
+        # The demos command the hand open (0) or closed (1), never between; a sampled 0.35
+        # where the flow is unsure of the timing half-closes the hand over the cup, and the
+        # next chunk then reads the narrower fingers as a grasp (measured, docs/policy.md).
+        self.gripper_threshold = gripper_threshold
         if threads is not None:
             torch.set_num_threads(threads)
         self.camera = self.ckpt.camera.removeprefix("observation.images.")
@@ -89,6 +94,8 @@ class BuiltinVLA:
             actions = norm.absolute(normed, state)
         else:
             actions = norm.clip(self._kin.to_joints(state[:7], norm.denorm_actions(normed)))
+        if self.gripper_threshold is not None:
+            actions[:, 7] = (actions[:, 7] > self.gripper_threshold).astype(np.float64)
         tap = FeatureTap(visual=out.visual[0].float().numpy().copy(), visual_mask=None,
                          language=out.language[0].float().numpy().copy(),
                          language_mask=out.language_mask[0].numpy().copy(),

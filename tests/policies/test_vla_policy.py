@@ -144,3 +144,17 @@ def test_loads_from_a_file(tmp_path: Path) -> None:
     for p in (a, b):
         p.reset(instruction=INSTRUCTION, seed=2)
     np.testing.assert_allclose(a.infer(obs).actions, b.infer(obs).actions, atol=1e-6)
+
+
+def test_gripper_is_sent_open_or_closed_unless_asked_for_the_sample() -> None:
+    ck = tiny_checkpoint()
+    sampled = BuiltinVLA(ck, flow_steps=4, gripper_threshold=None)
+    binary = BuiltinVLA(ck, flow_steps=4)
+    for p in (sampled, binary):
+        p.reset(instruction=INSTRUCTION, seed=3)
+    raw = sampled.infer(observation()).actions
+    out = binary.infer(observation()).actions
+    assert set(np.unique(out[:, 7])) <= {0.0, 1.0}
+    np.testing.assert_array_equal(out[:, 7], (raw[:, 7] > 0.5).astype(float))
+    np.testing.assert_array_equal(out[:, :7], raw[:, :7])
+    assert len(np.unique(raw[:, 7])) > 2  # the untrained sample is not already binary
