@@ -1,4 +1,6 @@
-"""The collision model: real convex hulls, and the swept-path broad phase against coal alone."""
+"""The collision model: real convex hulls, and the swept-path check against coal on every pair.
+
+(The bounds of the broad phase: test_path_bounds.py.)"""
 
 from __future__ import annotations
 
@@ -53,39 +55,10 @@ def test_narrow_phase_does_not_depend_on_the_previous_query(fr3, geometry):
         assert first == again
 
 
-
 def _random_paths(robot, rng: np.random.Generator, n: int, step: float):
     for _ in range(n):
         q0 = rng.uniform(robot.limits.q_min, robot.limits.q_max)
         yield q0, q0 + rng.uniform(-step, step, 7)
-
-
-@pytest.mark.parametrize("name", ["fr3", "panda"])
-def test_batched_kinematics_match_pinocchio(name):
-    robot = load_robot(name)
-    g = SafetyFilter(robot, load_supervisor_config().safety, period_s=1 / 15).geometry
-    assert g.bounds is not None
-    qs = np.random.default_rng(1).uniform(robot.limits.q_min, robot.limits.q_max, (6, 7))
-    placements = g.bounds.kinematics(qs)
-    for q, out in zip(qs, placements, strict=True):
-        pin.forwardKinematics(g.model, g.data, q)
-        for i in range(g.model.njoints):
-            np.testing.assert_allclose(out[i], g.data.oMi[i].homogeneous, atol=1e-12)
-
-
-def test_broad_phase_keeps_every_pair_coal_finds_in_contact(fr3, geometry):
-    g, rng = geometry, np.random.default_rng(2)
-    assert g.bounds is not None
-    kept = touching = 0
-    for _ in range(400):
-        q = rng.uniform(fr3.limits.q_min, fr3.limits.q_max)
-        pin.computeCollisions(g.model, g.data, g.gmodel, g.gdata, q, False)
-        hits = {k for k, r in enumerate(g.gdata.collisionResults) if r.isCollision()}
-        near = set(g.bounds.near_pairs(q[None]))
-        assert hits <= near
-        touching, kept = touching + len(hits), kept + len(near)
-    assert touching > 100  # the sample does reach contacts
-    assert kept < 0.5 * 400 * g.n_pairs  # and most pairs are skipped
 
 
 @pytest.mark.parametrize("step", [0.05, 0.6])
