@@ -15,12 +15,12 @@ The workspace box and the table plane are coal halfspaces fixed to the world and
 paired with every moving link's hull, so the same call checks them (world frame [m]).
 The base link (fixed to the world) is not paired: it cannot move and stands on the table.
 
-The swept path (`first_contact_on_path`) is checked in two phases. `PathBounds`
-(`path_bounds.py`) runs the forward kinematics of all its configurations at once in numpy
-and bounds every geometry by a sphere and a world-aligned box that contain it; a pair whose bounds are more than
-`BROAD_MARGIN` apart cannot touch and is skipped. Only the rest go to coal, in the same
-order as before (configuration, then pair index), so the first contact found, its rule
-and its fraction of the step are the ones a check of every pair would report.
+The swept path (`first_contact_on_path`) goes through `SweptPath` (`swept_path.py`): each
+pair's clearance is carried from one target to the next with a bound on how far the
+joints' motion can move its geometries (`path_bounds.py`), a batched numpy box screen
+takes over when many pairs need a fresh look, and only the pairs no bound clears go to
+coal, in the order of checking every pair (configuration, then pair index), so the first
+contact found, its rule and its fraction of the step are the ones that check would report.
 """
 
 from __future__ import annotations
@@ -37,7 +37,9 @@ import yaml
 
 from vlaconf.configs.loader import ConfigError
 from vlaconf.drivers.description import RobotDescription
-from vlaconf.supervisor.path_bounds import PathBounds
+from vlaconf.supervisor.cover import build_cover
+from vlaconf.supervisor.path_bounds import PathBounds, joint_axes, motion_coefficients
+from vlaconf.supervisor.swept_path import SweptPath
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -159,7 +161,14 @@ class ArmGeometry:
         ]
         self.pair_kinds = [self._kind.get(objs[p.second].name, "self_collision")
                            for p in self.gmodel.collisionPairs]
-        self.bounds = PathBounds.build(self.model, self.gmodel)  # None: not all joints revolute
+        self.bounds: PathBounds | None = None  # None: not all joints revolute, each configuration in full
+        self.path: SweptPath | None = None
+        axes = joint_axes(self.model)
+        if axes is not None:
+            self.bounds = PathBounds(self.model, self.gmodel, axes)
+            cover = build_cover(self.gmodel)
+            motion = motion_coefficients(self.model, cover.gmodel, axes)  # None: an unbounded moving geometry
+            self.path = SweptPath(self.model, self.gmodel, self.bounds, cover, motion)
 
     def _label(self, index: int) -> str:
         name = str(self.gmodel.geometryObjects[index].name)
@@ -200,23 +209,19 @@ class ArmGeometry:
                               fractions: FloatArray) -> tuple[str, str, str, float] | None:
         """(rule, a, b, fraction) of the first contact at q0 + f * (q1 - q0), f in `fractions`
         (increasing, (F,)), checked in that order; None when every configuration is free."""
-        qs = q0 + fractions[:, None] * (q1 - q0)
-        if self.bounds is None:
+        if self.path is None:
+            qs = q0 + fractions[:, None] * (q1 - q0)
             for f, q in zip(fractions.tolist(), qs, strict=True):
                 hit = self.first_contact(q)
                 if hit is not None:
                     return (*hit, f)
             return None
-        n, placed = self.n_pairs, -1
-        for key in self.bounds.near_pairs(qs):
-            i, k = divmod(key, n)
-            if i != placed:
-                pin.updateGeometryPlacements(self.model, self.data, self.gmodel, self.gdata, qs[i])
-                placed = i
-            if pin.computeCollision(self.gmodel, self.gdata, k):
-                a, b = self.pair_names[k]
-                return self.pair_kinds[k], a, b, float(fractions[i])
-        return None
+        found = self.path.first_contact(q0, q1, fractions)
+        if found is None:
+            return None
+        k, i = found
+        a, b = self.pair_names[k]
+        return self.pair_kinds[k], a, b, float(fractions[i])
 
     def manipulability(self, q: FloatArray) -> float:
         """Yoshikawa's sqrt(det(J J^T)) of the TCP frame's 6x7 Jacobian (world-aligned) at q."""

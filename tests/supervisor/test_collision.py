@@ -1,6 +1,7 @@
 """The collision model: real convex hulls, and the swept-path check against coal on every pair.
 
-(The bounds of the broad phase: test_path_bounds.py.)"""
+(The bounds the swept path rests on: test_path_bounds.py, test_cover.py; sequences of
+paths that wear the carried clearance down: test_swept_path.py.)"""
 
 from __future__ import annotations
 
@@ -80,7 +81,7 @@ def test_path_check_reports_what_checking_every_pair_reports(fr3, geometry, step
 
 def test_path_check_without_batched_bounds_checks_each_configuration(fr3):
     g = SafetyFilter(fr3, load_supervisor_config().safety, period_s=1 / 15).geometry
-    g.bounds = None  # what a robot with a non-revolute joint gets
+    g.bounds = g.path = None  # what a robot with a non-revolute joint gets
     rng, fractions = np.random.default_rng(4), np.arange(1, 6) / 5
     fast = SafetyFilter(fr3, load_supervisor_config().safety, period_s=1 / 15).geometry
     for q0, q1 in _random_paths(fr3, rng, 300, 0.6):
