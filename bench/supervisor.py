@@ -10,7 +10,8 @@ common case, all rules and all `swept_points` configurations evaluated) through
 `SafetyFilter.check` and prints the wall-clock percentiles [µs] of one check.
 Pinned to one core, one thread; run on a quiet machine, the p99 reflects other load.
 
-With --baseline REV, `supervisor/collision.py`, `safety.py` and `transitions.py` are also
+With --baseline REV, the supervisor's collision modules (`path_bounds.py`, `cover.py`,
+`swept_path.py`, `collision.py`: those REV has), `safety.py` and `transitions.py` are also
 loaded as they were at git revision REV and timed on the same inputs, in blocks
 interleaved with the current code, and baseline_* figures and current / baseline ratios
 are printed.
@@ -20,12 +21,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from revision import load_revision
+from revision import ROOT, load_revision
 
 from vlaconf.drivers.description import load_robot
 from vlaconf.supervisor.config import load_supervisor_config
@@ -33,6 +35,19 @@ from vlaconf.supervisor.safety import SafetyFilter
 from vlaconf.supervisor.transitions import TransitionPlanner
 
 BLOCK = 250  # calls per interleaved block with --baseline
+# In import order; a revision may predate some of them (then the current one is used).
+SUPERVISOR = ["path_bounds", "cover", "swept_path", "collision", "safety", "transitions"]
+
+
+def baseline_modules(rev: str) -> dict[str, Any]:
+    """The supervisor's modules as they were at `rev` (those it has), by module name."""
+    found = []
+    for name in SUPERVISOR:
+        path = f"supervisor/{name}.py"
+        there = subprocess.run(["git", "cat-file", "-e", f"{rev}:{path}"], cwd=ROOT, capture_output=True)
+        if there.returncode == 0:
+            found.append((f"vlaconf.supervisor.{name}", path))
+    return load_revision(rev, found)
 
 
 def interleaved(calls: list[Callable[[int], object]], n: int) -> list[np.ndarray]:
@@ -103,11 +118,7 @@ def main() -> None:
     filters: list[Any] = [SafetyFilter(robot, sup.safety, period_s=1 / args.hz)]
     planners: list[Any] = [TransitionPlanner(robot.limits, sup.transitions.dynamics_factor)]
     if args.baseline:
-        old = load_revision(args.baseline, [
-            ("vlaconf.supervisor.collision", "supervisor/collision.py"),
-            ("vlaconf.supervisor.safety", "supervisor/safety.py"),
-            ("vlaconf.supervisor.transitions", "supervisor/transitions.py"),
-        ])
+        old = baseline_modules(args.baseline)
         filters.append(old["vlaconf.supervisor.safety"].SafetyFilter(robot, sup.safety, period_s=1 / args.hz))
         planners.append(old["vlaconf.supervisor.transitions"].TransitionPlanner(
             robot.limits, sup.transitions.dynamics_factor))
