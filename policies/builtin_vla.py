@@ -72,7 +72,7 @@ class BuiltinVLA:
         w, h = self.ckpt.record_size
         if frame.shape[0] > h and frame.shape[1] > w:
             frame = np.asarray(cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA), np.uint8)
-        img = resize(frame, self.cfg.image_size)
+        img = resize(frame, self.cfg.input_size)
         return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 255.0
 
     @torch.inference_mode()

@@ -49,6 +49,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="model input [px]; 128 uses 16 px patches (64 tokens either way)")
     t.add_argument("--aux-points", type=int, default=None,
                    help="task key points the keypoints learn to locate (auxiliary loss, 0-4)")
+    t.add_argument("--keypoint-image", type=int, choices=(0, 128), default=None,
+                   help="input size [px] of a separate keypoint stem (0 = off)")
     t.add_argument("--flow-samples", type=int, default=None,
                    help="flow-matching draws per sample and trunk pass")
     i = sub.add_parser("info", help="print a checkpoint's header")
@@ -72,6 +74,8 @@ def _model_config(args: argparse.Namespace) -> VLAConfig:
         if not 0 <= args.aux_points <= 4:
             raise ValueError(f"--aux-points must be in 0..4, got {args.aux_points}")
         kw["aux_points"] = args.aux_points
+    if args.keypoint_image is not None:
+        kw["keypoint_image"] = args.keypoint_image
     if args.image_size == 128:
         kw.update(image_size=128, patch=16, stem_channels=(32, 64, 64))
     elif args.image_size == 64:

@@ -67,8 +67,15 @@ class VLAConfig:
     # Task key points the first keypoints are trained to locate (auxiliary loss from the
     # demos' observation.environment_state; 0 = off). Unused at inference.
     aux_points: int = 0
+    # Input size [px] of a separate keypoint stem (0 = keypoints from the token stem's first
+    # block at image_size). At 128 px the stride-2 keypoint map is 64 x 64 cells, 3 cm of
+    # table each instead of 6 cm at 64 px; the token stem then sees the input 2x2-averaged.
+    keypoint_image: int = 0
 
     def __post_init__(self) -> None:
+        if self.keypoint_image and (self.keypoint_image % self.image_size or not self.keypoints):
+            raise ValueError(f"keypoint_image {self.keypoint_image} must be a multiple of "
+                             f"image_size {self.image_size}, with keypoints > 0")
         if self.action_space not in ACTION_SPACES:
             raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {self.action_space!r}")
         if self.aux_points and not self.keypoints:
@@ -85,6 +92,11 @@ class VLAConfig:
             raise ValueError(f"tap_layer {self.tap_layer} not in 0..{self.n_layers}")
         if self.d_model % self.n_heads:
             raise ValueError("d_model must be divisible by n_heads")
+
+    @property
+    def input_size(self) -> int:
+        """Side [px] of the square image the model takes."""
+        return self.keypoint_image or self.image_size
 
     @property
     def state_dim(self) -> int:
@@ -154,9 +166,15 @@ class VLAModel(nn.Module):
             rest += block(cin, cout)
         self.stem = nn.Sequential(*rest, nn.Conv2d(chans[-1], d, 4, stride=2, padding=1))
         k = cfg.keypoints
-        self.keypoint_maps = nn.Conv2d(chans[0], k, 1) if k else None
+        # Narrow (16 channels): at 64 x 64 cells a 3 x 3 conv of 32 channels cost half the
+        # training rate; 16 costs about a fifth.
+        self.keypoint_stem = (nn.Sequential(*block(3, 16), nn.Conv2d(16, 16, 3, padding=1),
+                                            nn.GroupNorm(4, 16), nn.GELU())
+                              if cfg.keypoint_image else None)
+        kp_in = 16 if cfg.keypoint_image else chans[0]
+        self.keypoint_maps = nn.Conv2d(kp_in, k, 1) if k else None
         self.keypoint_proj = nn.Sequential(nn.Linear(2 * k, d), nn.GELU(), nn.Linear(d, d)) if k else None
-        side = cfg.image_size // 2
+        side = cfg.input_size // 2
         grid = (torch.arange(side, dtype=torch.float32) + 0.5) / side * 2.0 - 1.0
         self.register_buffer("_grid", grid, persistent=False)
         self.visual_pos = nn.Parameter(torch.randn(1, cfg.n_visual, d) * 0.02)
@@ -197,10 +215,14 @@ class VLAModel(nn.Module):
         return torch.cat([(prob.sum(2) * grid).sum(-1), (prob.sum(3) * grid).sum(-1)], dim=-1)
 
     def trunk(self, image: Tensor, words: Tensor, word_mask: Tensor, state: Tensor) -> TrunkOutput:
-        """image (B, 3, S, S) float in [0, 1]; words (B, W) int64; word_mask (B, W) bool;
-        state (B, 8) normalised. One pass; the tap is read from the same pass."""
+        """image (B, 3, S, S) float in [0, 1], S = `input_size`; words (B, W) int64; word_mask
+        (B, W) bool; state (B, state_dim) normalised. One pass; the tap is read from it."""
         cfg = self.cfg
-        fine = self.stem_fine(image * 2.0 - 1.0)
+        x_in = image * 2.0 - 1.0
+        tokens_in = x_in
+        if cfg.keypoint_image:
+            tokens_in = nn.functional.avg_pool2d(x_in, cfg.keypoint_image // cfg.image_size)
+        fine = self.stem_fine(tokens_in)
         v = self.stem(fine).flatten(2).transpose(1, 2) + self.visual_pos
         w = self.word_emb(words) + self.word_pos[:, : words.shape[1]]
         p = self.proprio(state)[:, None, :]
@@ -220,7 +242,8 @@ class VLAModel(nn.Module):
         xy = None
         if self.cfg.keypoints:
             assert self.keypoint_proj is not None
-            xy = self._keypoint_xy(fine)
+            xy = self._keypoint_xy(self.keypoint_stem(x_in) if self.keypoint_stem is not None
+                                   else fine)
             parts.append(self.keypoint_proj(xy.to(fine.dtype)).to(x.dtype))
         context = torch.cat(parts, dim=-1)
         return TrunkOutput(context=context, visual=tapped[:, :nv],

@@ -100,7 +100,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
     else:
         model = None
         provenance = {}
-    demos = load_demos(demo_dirs, (model.cfg if model else cfg.model).image_size,
+    demos = load_demos(demo_dirs, (model.cfg if model else cfg.model).input_size,
                        camera=cfg.camera, max_episodes=cfg.max_episodes, corrections=fixes)
     if model is None:
         vocab = Vocab.from_texts([*Vocab.from_tasks().words[2:], *demos.instructions])

@@ -112,3 +112,24 @@ def test_sampling_is_deterministic_with_a_seeded_generator() -> None:
 def test_config_rejects_bad_shapes(bad: dict[str, int]) -> None:
     with pytest.raises(ValueError):
         VLAConfig(**{**TINY.to_json(), "stem_channels": (8, 16), **bad})
+
+
+def test_a_separate_keypoint_stem_reads_the_full_size_input() -> None:
+    torch.manual_seed(0)
+    cfg = VLAConfig(**{**TINY.to_json(), "stem_channels": (8, 16), "keypoint_image": 32,
+                       "keypoints": 4})
+    assert cfg.input_size == 32 and cfg.image_size == 16
+    m = VLAModel(cfg).eval()
+    inp = _inputs(2, cfg)
+    inp["image"] = torch.rand(2, 3, 32, 32)
+    out = m.trunk(**inp)
+    assert out.visual.shape == (2, 4, 32) and out.keypoint_xy is not None
+    assert out.keypoint_xy.shape == (2, 8) and out.keypoint_xy.abs().max() <= 1.0
+    # Tokens come from the 2 x 2 average; a change that keeps every 2 x 2 mean keeps them.
+    swapped = inp["image"].clone()
+    swapped[:, :, 0::2, :], swapped[:, :, 1::2, :] = inp["image"][:, :, 1::2, :], inp["image"][:, :, 0::2, :]
+    same = m.trunk(**{**inp, "image": swapped})
+    torch.testing.assert_close(same.visual, out.visual)
+    assert not torch.allclose(same.keypoint_xy, out.keypoint_xy)  # the keypoints see pixels
+    with pytest.raises(ValueError, match="multiple of image_size"):
+        VLAConfig(**{**cfg.to_json(), "keypoint_image": 24})
