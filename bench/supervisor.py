@@ -73,10 +73,11 @@ def report(name: str, times: list[np.ndarray], baseline: str | None) -> None:
         print(f"{name}_ratio_p99_current_over_baseline={pct[0][1] / pct[1][1]:.3f}")
 
 
-def bench_safety(robot: Any, filters: list[Any], steps: int, hz: float) -> list[np.ndarray]:
+def bench_safety(robot: Any, filters: list[Any], steps: int, hz: float, amplitude: float,
+                 freq: float) -> list[np.ndarray]:
     t = np.arange(steps) / hz
-    # 0.1 rad sinusoids at 0.3 Hz: well inside every limit, so nothing short-circuits.
-    targets = robot.home + 0.1 * np.sin(2 * np.pi * 0.3 * t[:, None] + np.arange(7))
+    # By default 0.1 rad sinusoids at 0.3 Hz: well inside every limit, so nothing short-circuits.
+    targets = robot.home + amplitude * np.sin(2 * np.pi * freq * t[:, None] + np.arange(7))
     dq0 = np.zeros(7)
     actions: set[str] = set()
 
@@ -111,6 +112,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--hz", type=float, default=15.0)
     ap.add_argument("--baseline", metavar="REV", help="also time the supervisor as of git revision REV")
+    ap.add_argument("--amplitude", type=float, default=0.1, help="[rad] of the target sinusoids")
+    ap.add_argument("--freq", type=float, default=0.3, help="[Hz] of the target sinusoids (faster: more motion "
+                    "per step, so more link pairs need a fresh look)")
     args = ap.parse_args()
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[-1]})
     robot = load_robot(args.robot)
@@ -123,7 +127,8 @@ def main() -> None:
         planners.append(old["vlaconf.supervisor.transitions"].TransitionPlanner(
             robot.limits, sup.transitions.dynamics_factor))
     print(f"load_average_1min={os.getloadavg()[0]:.2f} cores={os.cpu_count()}")
-    report("safety_check", bench_safety(robot, filters, args.steps, args.hz), args.baseline)
+    times = bench_safety(robot, filters, args.steps, args.hz, args.amplitude, args.freq)
+    report("safety_check", times, args.baseline)
     report("transition_plan", bench_transitions(robot, planners, args.steps), args.baseline)
 
 
