@@ -63,14 +63,17 @@ class SweptPath:
 
     def first_contact(self, q0: FloatArray, q1: FloatArray, fractions: FloatArray) -> tuple[int, int] | None:
         """(pair index, index into `fractions`) of the first contact at q0 + f * (q1 - q0) for f
-        in `fractions` (increasing, in (0, 1], (F,)), in that order; None when all are free. q [rad]."""
+        in `fractions` ((F,), in [0, 1]), in that order; None when all are free. q [rad]."""
+        near = fractions.tolist()
+        if not (near and min(near) >= 0.0 and max(near) <= 1.0):  # the bounds cover the segment only
+            raise ValueError(f"swept path fractions {near}: expected one or more values in [0, 1]")
         step = np.abs(q1 - q0)
         unclear = self._advance(q0, q1, step)
         if len(unclear) > EXACT_MAX:
             return self._screened(q0, q1, fractions, unclear)
         if len(unclear) == 0:
             return None
-        return self._collide(q0, q1, fractions, self._refine(q1, unclear, step, fractions))
+        return self._collide(q0, q1, fractions, self._refine(q1, unclear, step, near))
 
     def _advance(self, q0: FloatArray, q1: FloatArray, step: FloatArray) -> IntArray:
         """Take the travel since the last target, and along this path, off every room; the
@@ -84,7 +87,7 @@ class SweptPath:
         self._last = np.array(q1, dtype=np.float64)
         return (self._room <= 0.0).nonzero()[0]
 
-    def _refine(self, q1: FloatArray, unclear: IntArray, step: FloatArray, fractions: FloatArray) -> list[int]:
+    def _refine(self, q1: FloatArray, unclear: IntArray, step: FloatArray, near: list[float]) -> list[int]:
         """Coal hull distance at q1 for each cover pair out of room; the sorted keys
         i * n_pairs + k (configuration i, geometry pair k) that neither bound clears."""
         assert self._motion is not None  # every pair is out of room without it: never here
@@ -95,7 +98,7 @@ class SweptPath:
         self._room[unclear] = np.maximum(old, fresh)
         moves = self._motion[unclear] @ step  # [m] the most a distance changes along the path
         keys: list[int] = []
-        n, near = self._n_pairs, fractions.tolist()
+        n = self._n_pairs
         for c, m, before, r in zip(cs, moves.tolist(), old.tolist(), fresh, strict=True):
             if r > m:
                 continue

@@ -215,3 +215,10 @@ def test_a_non_finite_path_is_refused(fr3):
     with pytest.raises(ValueError, match="not finite"):
         g.first_contact_on_path(q, bad, FRACTIONS)
     assert g.first_contact_on_path(q, q + 0.01, FRACTIONS) == every_pair(g, q, q + 0.01)  # not poisoned
+
+
+@pytest.mark.parametrize("fractions", [np.array([0.5, 1.2]), np.array([-0.1, 0.5]), np.array([])])
+def test_fractions_outside_the_segment_are_refused(fr3, fractions):
+    g = _geometry(fr3)
+    with pytest.raises(ValueError, match="fractions"):
+        g.first_contact_on_path(fr3.home, fr3.home + 0.01, fractions)
