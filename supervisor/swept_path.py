@@ -70,7 +70,7 @@ class SweptPath:
         step = np.abs(q1 - q0)
         unclear = self._advance(q0, q1, step)
         if len(unclear) > EXACT_MAX:
-            return self._screened(q0, q1, fractions, unclear)
+            return self._screened(q0, q1, fractions, unclear, step)
         if len(unclear) == 0:
             return None
         return self._collide(q0, q1, fractions, self._refine(q1, unclear, step, near))
@@ -95,7 +95,7 @@ class SweptPath:
         cs = unclear.tolist()
         fresh = [pin.computeDistance(self._cover, self._cdata, c).min_distance - EXACT_MARGIN for c in cs]
         old = self._room[unclear]
-        self._room[unclear] = np.maximum(old, fresh)
+        self._room[unclear] = np.fmax(old, fresh)  # fmax: a NaN from coal never becomes room
         moves = self._motion[unclear] @ step  # [m] the most a distance changes along the path
         keys: list[int] = []
         n = self._n_pairs
@@ -104,14 +104,15 @@ class SweptPath:
                 continue
             at_q0 = before + m
             for i, f in enumerate(near):
-                if at_q0 <= f * m and r <= (1.0 - f) * m:
+                if not (at_q0 > f * m or r > (1.0 - f) * m):  # (a NaN clears nothing)
                     keys += [i * n + k for k in self._members[c]]
         keys.sort()
         return keys
 
-    def _screened(self, q0: FloatArray, q1: FloatArray, fractions: FloatArray,
-                  unclear: IntArray) -> tuple[int, int] | None:
-        """The batched box screen over all configurations, for the pairs of the unclear covers."""
+    def _screened(self, q0: FloatArray, q1: FloatArray, fractions: FloatArray, unclear: IntArray,
+                  step: FloatArray) -> tuple[int, int] | None:
+        """The batched box screen over all configurations, for the pairs of the unclear covers;
+        its bounds at the last configuration, carried on to q1, raise the rooms."""
         qs = q0 + fractions[:, None] * (q1 - q0)
         candidates = None
         if len(unclear) < len(self._room):
@@ -120,8 +121,11 @@ class SweptPath:
             candidates = out[self._owner]
         keys, lower = self._bounds.screen(qs, candidates)
         if self._motion is not None:  # a cover pair is as far as its nearest geometry pair
-            np.maximum(self._room, np.minimum.reduceat(lower[self._order], self._starts) - BROAD_MARGIN,
-                       out=self._room)
+            room = np.minimum.reduceat(lower[self._order], self._starts) - BROAD_MARGIN
+            short = 1.0 - float(fractions[-1])  # of the step from the last configuration to q1
+            if short > 0.0:
+                room -= short * (self._motion @ step)
+            np.fmax(self._room, room, out=self._room)
         return self._collide(q0, q1, fractions, keys, qs)
 
     def _collide(self, q0: FloatArray, q1: FloatArray, fractions: FloatArray, keys: list[int],

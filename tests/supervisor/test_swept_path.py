@@ -13,6 +13,7 @@ import itertools
 from collections.abc import Iterator
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from vlaconf.drivers.description import load_robot
@@ -39,9 +40,9 @@ def reference(fr3) -> ArmGeometry:
     return _geometry(fr3)
 
 
-def every_pair(g: ArmGeometry, q0, q1):
+def every_pair(g: ArmGeometry, q0, q1, fractions=FRACTIONS):
     """What checking every pair at every configuration reports (the definition)."""
-    for f in FRACTIONS:
+    for f in fractions:
         hit = g.first_contact(q0 + f * (q1 - q0))
         if hit is not None:
             return (*hit, float(f))
@@ -66,11 +67,12 @@ class Counting:
         path._screened, path._refine = count_screen, count_refine  # type: ignore[method-assign]
 
 
-def run(g: ArmGeometry, reference: ArmGeometry, segments: Iterator[Segment]) -> dict[str, int]:
+def run(g: ArmGeometry, reference: ArmGeometry, segments: Iterator[Segment],
+        fractions=FRACTIONS) -> dict[str, int]:
     out = {"calls": 0, "hits": 0, "inside": 0}
     for q0, q1 in segments:
-        expected = every_pair(reference, q0, q1)
-        assert g.first_contact_on_path(q0, q1, FRACTIONS) == expected, (q0.tolist(), q1.tolist())
+        expected = every_pair(reference, q0, q1, fractions)
+        assert g.first_contact_on_path(q0, q1, fractions) == expected, (q0.tolist(), q1.tolist())
         out["calls"] += 1
         out["hits"] += expected is not None
         out["inside"] += expected is not None and expected[3] < 1.0 and every_pair(reference, q1, q1) is None
@@ -215,6 +217,38 @@ def test_a_non_finite_path_is_refused(fr3):
     with pytest.raises(ValueError, match="not finite"):
         g.first_contact_on_path(q, bad, FRACTIONS)
     assert g.first_contact_on_path(q, q + 0.01, FRACTIONS) == every_pair(g, q, q + 0.01)  # not poisoned
+
+
+def test_paths_checked_short_of_their_end(fr3, reference):
+    """Fractions that stop short of the target: the rooms must still hold at the target. A jump
+    (the box screen) into a contact region, then small steps from there."""
+    g = _geometry(fr3)
+    rng, hits = np.random.default_rng(18), 0
+    for _ in range(30):
+        far, start = rng.uniform(fr3.limits.q_min, fr3.limits.q_max), near_contact(fr3, reference, rng)
+        qs = walk(fr3, rng, 10, 0.01, start)
+        segments = itertools.chain([(far, start)], pairs_of(qs))
+        hits += run(g, reference, segments, np.array([0.05, 0.5]))["hits"]
+    assert hits > 30
+
+
+def test_a_distance_coal_cannot_give_clears_nothing(fr3, reference, monkeypatch):
+    """NaN distances (a failed query) leave every pair to the collision test."""
+    g = _geometry(fr3)
+    asked = []
+
+    class NoDistance:
+        min_distance = float("nan")
+
+    def nan_distance(gmodel, gdata, k):
+        asked.append(k)
+        return NoDistance()
+
+    rng = np.random.default_rng(19)
+    run(g, reference, pairs_of(walk(fr3, rng, 5, 0.01)))  # rooms from the box screen first
+    monkeypatch.setattr(pin, "computeDistance", nan_distance)
+    got = run(g, reference, pairs_of(walk(fr3, rng, 60, 0.01, near_contact(fr3, reference, rng))))
+    assert asked and got["hits"] > 5
 
 
 @pytest.mark.parametrize("fractions", [np.array([0.5, 1.2]), np.array([-0.1, 0.5]), np.array([])])
