@@ -15,12 +15,13 @@ The workspace box and the table plane are coal halfspaces fixed to the world and
 paired with every moving link's hull, so the same call checks them (world frame [m]).
 The base link (fixed to the world) is not paired: it cannot move and stands on the table.
 
-The swept path (`first_contact_on_path`) goes through `SweptPath` (`swept_path.py`): each
-pair's clearance is carried from one target to the next with a bound on how far the
-joints' motion can move its geometries (`path_bounds.py`), a batched numpy box screen
-takes over when many pairs need a fresh look, and only the pairs no bound clears go to
-coal, in the order of checking every pair (configuration, then pair index), so the first
-contact found, its rule and its fraction of the step are the ones that check would report.
+The swept path (`first_contact_on_path`) goes through `SweptPath` (`swept_path.py`): the
+clearance of each pair of links (`cover.py`) is carried from one target to the next, less
+a bound on how far the joints' motion can move their geometries (`path_bounds.py`); a
+batched numpy box screen takes over when many need a fresh look; only the pairs no bound
+clears go to coal, in the order of checking every pair (configuration, then pair index),
+so the first contact found, its rule and its fraction of the step are the ones that check
+would report.
 """
 
 from __future__ import annotations
@@ -209,7 +210,7 @@ class ArmGeometry:
     def first_contact_on_path(self, q0: FloatArray, q1: FloatArray,
                               fractions: FloatArray) -> tuple[str, str, str, float] | None:
         """(rule, a, b, fraction) of the first contact at q0 + f * (q1 - q0), f in `fractions`
-        (increasing, (F,)), checked in that order; None when every configuration is free."""
+        ((F,), each in [0, 1]), checked in that order; None when every configuration is free."""
         if self.path is None:
             qs = q0 + fractions[:, None] * (q1 - q0)
             for f, q in zip(fractions.tolist(), qs, strict=True):

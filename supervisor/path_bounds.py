@@ -151,12 +151,6 @@ class PathBounds:
         self._geometries(gmodel)
         self._pairs(gmodel)
 
-    @classmethod
-    def build(cls, model: Any, gmodel: Any) -> PathBounds | None:
-        """Bounds for a model of 1-dof revolute joints about a frame axis, else None."""
-        axes = joint_axes(model)
-        return None if axes is None else cls(model, gmodel, axes)
-
     def _geometries(self, gmodel: Any) -> None:
         objs = gmodel.geometryObjects
         self._solid = {g: n for n, g in enumerate(i for i, o in enumerate(objs)
