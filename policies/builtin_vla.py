@@ -21,6 +21,7 @@ import torch
 from vlaconf.confidence.tap import FeatureTap
 
 from .base import Observation, PolicyMetadata, PolicyOutput
+from .motion import plan_start
 from .vla_checkpoint import VLACheckpoint, load
 from .vla_data import resize
 from .vla_kinematics import TcpKinematics
@@ -82,18 +83,20 @@ class BuiltinVLA:
         chunk (TCP motions from the observed pose) goes through IK first."""
         state = obs.state
         norm = self.ckpt.norm
+        base = plan_start(obs, None)  # the target in force, as the demos' chunks start
         if self._kin is None:
             feats = state.astype(np.float32)
         else:
             pos, rot = self._kin.poses(state[:7])
-            feats = self._kin.state_features(state, pos, rot)[0]
+            base_pos, _ = self._kin.poses(base)
+            feats = self._kin.state_features(state, pos, rot, base_pos)[0]
         s = torch.from_numpy(norm.norm_state(feats))[None]
         out = self.model.trunk(self._image(obs), self._words, self._mask, s)
         normed = self.model.sample(out.context, self.flow_steps, generator=self._gen)[0].numpy()
         if self._kin is None:
             actions = norm.absolute(normed, state)
         else:
-            actions = norm.clip(self._kin.to_joints(state[:7], norm.denorm_actions(normed)))
+            actions = norm.clip(self._kin.to_joints(base, norm.denorm_actions(normed)))
         if self.gripper_threshold is not None:
             actions[:, 7] = (actions[:, 7] > self.gripper_threshold).astype(np.float64)
         tap = FeatureTap(visual=out.visual[0].float().numpy().copy(), visual_mask=None,

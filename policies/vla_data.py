@@ -25,6 +25,8 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow.parquet as pq
 
+from .motion import MAX_START_GAP
+
 SCENE_KEY = "observation.images.scene"
 ENV_KEY = "observation.environment_state"
 ENV_SIZE = 12  # vlaconf.sim.key_points.SIZE: 4 key points x (x, y, z)
@@ -51,7 +53,10 @@ class DemoSet:
     [rad x7, closure]; episode_end (N,) int64: exclusive end index of the step's episode;
     instruction (N,) index into `instructions`; tasks: task name per episode;
     env (N, 12) f32 task key points [m] (NaN where a recording has none, e.g. corrections);
-    robot: the datasets' robot_type (one per DemoSet).
+    robot: the datasets' robot_type (one per DemoSet); commanded (N, 7) f32: the joint
+    target in force when step i was observed (`Observation.commanded_q`: the previous
+    row's action), the measured joints where there was none (first step, after a hold) or
+    it was more than `MAX_START_GAP` away.
     """
 
     frames: npt.NDArray[np.uint8]
@@ -63,8 +68,11 @@ class DemoSet:
     tasks: list[str]
     env: F32 | None = None
     robot: str = "fr3"
+    commanded: F32 | None = None
 
     def __post_init__(self) -> None:
+        if self.commanded is None:
+            self.commanded = self.state[:, :7].copy()
         if self.env is None:
             self.env = np.full((len(self.state), ENV_SIZE), np.nan, np.float32)
 
@@ -103,9 +111,9 @@ def _runs(flags: npt.NDArray[np.bool_], min_len: int = 2) -> list[tuple[int, int
 
 def _read_episode(root: Path, info: dict[str, Any], index: int, length: int, camera: str,
                   image_size: int, corrections: bool
-                  ) -> tuple[F32, F32, F32, npt.NDArray[np.uint8], list[tuple[int, int]]]:
-    """One episode's state, action, key points (NaN if not recorded), frames and the
-    [start, end) row ranges to train on."""
+                  ) -> tuple[F32, F32, F32, F32, npt.NDArray[np.uint8], list[tuple[int, int]]]:
+    """One episode's state, action, commanded joints, key points (NaN if not recorded),
+    frames and the [start, end) row ranges to train on."""
     chunk, file = index // info["chunks_size"], index % info["chunks_size"]
     data_path = root / info["data_path"].format(chunk_index=chunk, file_index=file)
     video_path = root / info["video_path"].format(video_key=camera, chunk_index=chunk,
@@ -135,7 +143,17 @@ def _read_episode(root: Path, info: dict[str, Any], index: int, length: int, cam
         ranges = _runs(flags)
     else:
         ranges = [(0, n)] if n >= 2 else []
-    return s, a, e, f, ranges
+    return s, a, commanded_joints(s, a), e, f, ranges
+
+
+def commanded_joints(state: F32, action: F32) -> F32:
+    """(N, 8) measured states and (N, 8) sent actions (NaN = hold) -> (N, 7) the target in
+    force at each observation, as `policies.motion.plan_start` picks its row 0."""
+    out = state[:, :7].copy()
+    prev = action[:-1, :7]
+    ok = np.isfinite(prev).all(1) & (np.abs(prev - state[1:, :7]).max(1) < MAX_START_GAP)
+    out[1:][ok] = prev[ok]
+    return out
 
 
 def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
@@ -147,7 +165,7 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
     as an episode of its own, whatever the episode's outcome: the expert's commands
     from states the policy itself reached.
     """
-    frames, states, actions, envs, ends, instr = [], [], [], [], [], []
+    frames, states, actions, envs, commands, ends, instr = [], [], [], [], [], [], []
     robots: set[str] = set()
     instructions: list[str] = []
     tasks: list[str] = []
@@ -175,7 +193,7 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
                     continue
                 if max_episodes is not None and len(tasks) >= max_episodes:
                     break
-                s, a, e, f, ranges = _read_episode(root, info, index, length, camera, image_size,
+                s, a, c, e, f, ranges = _read_episode(root, info, index, length, camera, image_size,
                                                 is_fix)
                 if text not in instructions:
                     instructions.append(text)
@@ -185,6 +203,7 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
                     states.append(s[lo:hi])
                     actions.append(a[lo:hi])
                     envs.append(e[lo:hi])
+                    commands.append(c[lo:hi])
                     ends.append(np.full(hi - lo, total, np.int64))
                     instr.append(np.full(hi - lo, instructions.index(text), np.int64))
                     tasks.append(task)
@@ -197,4 +216,5 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
     return DemoSet(frames=np.concatenate(frames), state=np.concatenate(states),
                    action=np.concatenate(actions), episode_end=np.concatenate(ends),
                    instruction=np.concatenate(instr), instructions=instructions, tasks=tasks,
-                   env=np.concatenate(envs), robot=robots.pop())
+                   env=np.concatenate(envs), robot=robots.pop(),
+                   commanded=np.concatenate(commands))

@@ -8,13 +8,20 @@ thousand demo frames (v2: joint deltas, 0-6 % on the cup). The measured TCP pose
 also a proprio input, so heights are read directly instead of through learned FK.
 
 Conventions (world frame, metres, radians):
-  state features (17,): q1..q7, gripper width, TCP position (3), TCP rotation as its
-    first two columns (6; continuous, unlike Euler angles);
-  chunk target row k (7,): p_{i+k} - p_i (3), rotation vector of R_{i+k} R_i^T (3), and
-    the gripper closure in [0, 1], where p, R are the TCP poses of the commanded joints
-    (row k) and of the observed joints (step i).
+  base: the joint target in force when step i is observed (`Observation.commanded_q`, as
+    the scripted experts start their chunks: `motion.plan_start`), else the measured q;
+  state features (20,): q1..q7, gripper width, TCP position (3), TCP rotation as its
+    first two columns (6; continuous, unlike Euler angles), and the base TCP position
+    minus the measured one (3: how far the arm lags its command, a velocity proxy);
+  chunk target row k (7,): p_{i+k} - b_i (3), rotation vector of R_{i+k} B_i^T (3), and
+    the gripper closure in [0, 1], where p, R is the TCP pose of row k's joints and
+    b, B that of the base.
+Why the base and not the measured pose: the arm trails its command by 1-2 cm in motion.
+Chunks relative to the measured pose restart behind the command at every chunk switch
+(the v3 first run: each new chunk pulled the target back toward the arm, which crawled
+and closed its hand short of the cup); relative to the base they continue the command.
 Inference maps a predicted chunk back to joint targets with damped least-squares IK
-(`PoseIK`), row by row from the observed joints, so each row warm-starts from the last.
+(`PoseIK`), row by row from the base, so each row warm-starts from the last.
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ from scipy.spatial.transform import Rotation
 from .ik import IKError, PoseIK
 
 F64 = npt.NDArray[np.float64]
-TCP_STATE_DIM = 17
+TCP_STATE_DIM = 20
 TCP_ACTION_DIM = 7
 
 
@@ -50,17 +57,20 @@ class TcpKinematics:
         return pos, rot
 
     @staticmethod
-    def state_features(state: npt.ArrayLike, pos: F64, rot: F64) -> npt.NDArray[np.float32]:
-        """state (N, 8) with its TCP poses -> (N, 17) features (see the module docstring)."""
+    def state_features(state: npt.ArrayLike, pos: F64, rot: F64, base_pos: F64
+                       ) -> npt.NDArray[np.float32]:
+        """state (N, 8) with its TCP poses and the base TCP positions (N, 3) -> (N, 20)
+        features (see the module docstring)."""
         s = np.asarray(state, np.float32).reshape(-1, 8)
         cols = rot[:, :, :2].transpose(0, 2, 1).reshape(-1, 6)
-        return np.concatenate([s, pos, cols], axis=1).astype(np.float32)
+        lag = np.asarray(base_pos).reshape(-1, 3) - pos
+        return np.concatenate([s, pos, cols, lag], axis=1).astype(np.float32)
 
     @staticmethod
     def chunk_targets(pos: F64, rot: F64, chunk_pos: F64, chunk_rot: F64,
                       gripper: npt.ArrayLike) -> npt.NDArray[np.float32]:
-        """Step poses (N, 3), (N, 3, 3); chunk row poses (N, H, 3), (N, H, 3, 3); gripper
-        (N, H) -> (N, H, 7) targets relative to the step's TCP pose."""
+        """Base poses (N, 3), (N, 3, 3); chunk row poses (N, H, 3), (N, H, 3, 3); gripper
+        (N, H) -> (N, H, 7) targets relative to the base pose."""
         n, h = chunk_pos.shape[:2]
         dp = chunk_pos - pos[:, None, :]
         rel = chunk_rot @ np.swapaxes(rot, -1, -2)[:, None]
@@ -69,7 +79,7 @@ class TcpKinematics:
         return np.concatenate([dp, rv, g], axis=-1).astype(np.float32)
 
     def to_joints(self, q: npt.ArrayLike, target: npt.ArrayLike) -> F64:
-        """Observed joints q (7,) and a chunk target (H, 7) -> (H, 8) joint targets [rad] and
+        """Base joints q (7,) and a chunk target (H, 7) -> (H, 8) joint targets [rad] and
         closure. A row IK cannot reach within tolerance repeats the last reachable row
         (the arm holds there); the caller's safety filter still checks every row."""
         q0 = np.asarray(q, np.float64)

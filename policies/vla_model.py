@@ -9,7 +9,7 @@ Tokens (batch B, width D = `d_model`):
     instructions and paraphrases, `vlaconf.policies.vla_vocab`), `max_words` tokens with a
     validity mask (unknown words map to <unk>, padding is masked out of attention);
   proprio: one token from the normalised state (q1..q7, gripper width; with the
-    tcp_delta action space also the TCP position and rotation, 17 values).
+    tcp_delta action space also the TCP pose and its lag behind the command, 20 values).
 The trunk is a pre-norm transformer encoder over [visual | language | proprio]; its
 output at `tap_layer` (0 = embeddings, L = last layer) is what `FeatureTap` exposes.
 The action head is an MLP velocity field v(x_t, t | context) over the flattened,
@@ -100,7 +100,7 @@ class VLAConfig:
 
     @property
     def state_dim(self) -> int:
-        return 17 if self.action_space == "tcp_delta" else STATE_DIM
+        return 20 if self.action_space == "tcp_delta" else STATE_DIM
 
     @property
     def action_dim(self) -> int:

@@ -2,8 +2,9 @@
 
 `ChunkSpace` gives, per demo step i, the proprio features and the (H, A) chunk target:
   joint_delta: state (8,) as recorded; rows q_{i+k} - q_i (rad) and the closure;
-  tcp_delta: state (17,) with the TCP pose; rows are TCP motions relative to step i's
-    TCP pose and the closure (`vla_kinematics`; TCP poses are computed once at load).
+  tcp_delta: state (20,) with the TCP pose and its lag; rows are TCP motions relative
+    to the base (the target in force at step i) and the closure (`vla_kinematics`; TCP
+    poses are computed once at load).
 `Normaliser` holds per-feature and per-(row, column) statistics and the joint bounds the
 policy clips to; `Batcher` turns step indices into model tensors.
 """
@@ -38,9 +39,11 @@ class ChunkSpace:
         if kin is None:
             self.state: F32 = demos.state
             return
-        self._pos, self._rot = kin.poses(demos.state[:, :7])
+        assert demos.commanded is not None
+        pos, rot = kin.poses(demos.state[:, :7])
+        self._pos, self._rot = kin.poses(demos.commanded)  # the base
         self._apos, self._arot = kin.poses(demos.action[:, :7])
-        self.state = kin.state_features(demos.state, self._pos, self._rot)
+        self.state = kin.state_features(demos.state, pos, rot, self._pos)
 
     def targets(self, idx: npt.NDArray[np.int64]) -> F32:
         """(B,) step indices -> (B, H, A) un-normalised chunk targets."""

@@ -31,8 +31,10 @@ def test_state_features_hold_the_tcp_pose(kin: TcpKinematics) -> None:
     q = _path(kin, 3)
     state = np.concatenate([q, np.full((3, 1), 0.05)], axis=1)
     pos, rot = kin.poses(q)
-    f = kin.state_features(state, pos, rot)
+    base = pos + np.array([0.01, -0.02, 0.005])
+    f = kin.state_features(state, pos, rot, base)
     assert f.shape == (3, TCP_STATE_DIM) and f.dtype == np.float32
+    np.testing.assert_allclose(f[:, 17:20], np.tile([0.01, -0.02, 0.005], (3, 1)), atol=1e-6)
     np.testing.assert_allclose(f[:, :8], state, atol=1e-6)
     np.testing.assert_allclose(f[:, 8:11], pos, atol=1e-6)
     np.testing.assert_allclose(f[:, 11:14], rot[:, :, 0], atol=1e-6)  # first column

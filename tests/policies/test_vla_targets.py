@@ -9,7 +9,7 @@ import torch
 from vlaconf.policies.base import Observation
 from vlaconf.policies.builtin_vla import BuiltinVLA, kinematics
 from vlaconf.policies.vla_checkpoint import VLACheckpoint
-from vlaconf.policies.vla_data import DemoSet
+from vlaconf.policies.vla_data import DemoSet, commanded_joints
 from vlaconf.policies.vla_kinematics import TcpKinematics
 from vlaconf.policies.vla_model import VLAConfig, VLAModel
 from vlaconf.policies.vla_targets import Batcher, ChunkSpace, Normaliser
@@ -36,7 +36,9 @@ def line_demos(kin: TcpKinematics, n: int = 40) -> DemoSet:
         qs.append(q)
     qa = np.array(qs, np.float32)
     grip = (np.arange(n) % 20 > 12).astype(np.float32)[:, None]
-    state = np.concatenate([qa[:-1], np.full((n, 1), 0.08, np.float32)], axis=1)
+    # The measured arm trails its command by one step, as a tracking servo does.
+    state = np.concatenate([qa[np.maximum(np.arange(n) - 1, 0)], np.full((n, 1), 0.08, np.float32)],
+                           axis=1)
     action = np.concatenate([qa[1:], grip], axis=1)
     rng = np.random.default_rng(0)
     frames = np.zeros((n, 16, 16, 3), np.uint8)
@@ -48,23 +50,25 @@ def line_demos(kin: TcpKinematics, n: int = 40) -> DemoSet:
     return DemoSet(frames=frames, state=state, action=action,
                    episode_end=np.repeat([n // 2, n], n // 2).astype(np.int64),
                    instruction=np.zeros(n, np.int64), instructions=[INSTRUCTION],
-                   tasks=["cup_on_table"] * 2, env=env, robot="fr3")
+                   tasks=["cup_on_table"] * 2, env=env, robot="fr3",
+                   commanded=commanded_joints(state, action))
 
 
 def test_tcp_targets_round_trip_to_the_demo_joints(kin: TcpKinematics) -> None:
     d = line_demos(kin)
     space = ChunkSpace(d, 16, kin)
     norm = Normaliser.fit(d, 16, space=space)
-    assert norm.state_mean.shape == (17,) and norm.action_mean.shape == (16, 7)
+    assert norm.state_mean.shape == (20,) and norm.action_mean.shape == (16, 7)
     assert (norm.state_std[8:] >= 1e-2).all()  # the floor on the barely varying TCP features
     b = Batcher(d, norm, Vocab.from_texts([INSTRUCTION]), horizon=16, max_words=6, shift=0,
                 space=space, aux_points=1)
     out = b.batch(np.arange(len(d)), None)
-    assert out["state"].shape == (40, 17) and out["actions"].shape == (40, 16, 7)
+    assert out["state"].shape == (40, 20) and out["actions"].shape == (40, 16, 7)
     assert out["env"].shape == (40, 3) and torch.isfinite(out["env"]).all()
     target = norm.denorm_actions(out["actions"].numpy())
     for i in (0, 7, 19, 25):
-        joints = kin.to_joints(d.state[i, :7], target[i])
+        assert d.commanded is not None
+        joints = kin.to_joints(d.commanded[i], target[i])
         ref = d.action[space.chunk_idx[i]]
         assert np.abs(joints[:, :7] - ref[:, :7]).max() < 5e-3
         np.testing.assert_allclose(joints[:, 7], ref[:, 7], atol=1e-5)
@@ -77,7 +81,7 @@ def test_env_normalisation_keeps_missing_points_missing(kin: TcpKinematics) -> N
     assert (norm.env_std[3:] == 1.0).all() and (norm.env_mean[3:] == 0.0).all()
     e = norm.norm_env(d.env if d.env is not None else np.zeros(0, np.float32))
     assert np.isnan(e[:, 3:]).all() and abs(float(e[:, 0].mean())) < 1e-4
-    back = Normaliser.from_json(norm.to_json(), 16, state_dim=17, action_dim=7)
+    back = Normaliser.from_json(norm.to_json(), 16, state_dim=20, action_dim=7)
     np.testing.assert_array_equal(back.env_std, norm.env_std)
 
 
@@ -126,3 +130,16 @@ def test_a_tcp_checkpoint_acts_in_joint_space(kin: TcpKinematics) -> None:
     assert (out.actions >= norm.action_low - 1e-9).all() and (out.actions <= norm.action_high + 1e-9).all()
     # An untrained head predicts TCP motions of the demos' scale: joints stay near the arm.
     assert np.abs(out.actions[:, :7] - q).max() < 0.6
+
+
+def test_the_base_is_the_target_in_force_unless_there_was_none() -> None:
+    state = np.zeros((4, 8), np.float32)
+    action = np.zeros((4, 8), np.float32)
+    action[0, :7] = 0.05
+    action[1, :7] = np.nan  # a hold: nothing was in force at step 2
+    action[2, :7] = 0.5  # further than MAX_START_GAP from where the arm is at step 3
+    base = commanded_joints(state, action)
+    np.testing.assert_array_equal(base[0], 0.0)  # first step: the measured joints
+    np.testing.assert_allclose(base[1], 0.05)
+    np.testing.assert_array_equal(base[2], 0.0)
+    np.testing.assert_array_equal(base[3], 0.0)
