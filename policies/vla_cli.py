@@ -51,6 +51,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="task key points the keypoints learn to locate (auxiliary loss, 0-4)")
     t.add_argument("--keypoint-image", type=int, choices=(0, 128), default=None,
                    help="input size [px] of a separate keypoint stem (0 = off)")
+    t.add_argument("--aux-in-context", action="store_true",
+                   help="give the head the predicted key points and the raw proprio")
     t.add_argument("--flow-samples", type=int, default=None,
                    help="flow-matching draws per sample and trunk pass")
     i = sub.add_parser("info", help="print a checkpoint's header")
@@ -74,6 +76,8 @@ def _model_config(args: argparse.Namespace) -> VLAConfig:
         if not 0 <= args.aux_points <= 4:
             raise ValueError(f"--aux-points must be in 0..4, got {args.aux_points}")
         kw["aux_points"] = args.aux_points
+    if args.aux_in_context:
+        kw["aux_in_context"] = True
     if args.keypoint_image is not None:
         kw["keypoint_image"] = args.keypoint_image
     if args.image_size == 128:

@@ -71,8 +71,16 @@ class VLAConfig:
     # block at image_size). At 128 px the stride-2 keypoint map is 64 x 64 cells, 3 cm of
     # table each instead of 6 cm at 64 px; the token stem then sees the input 2x2-averaged.
     keypoint_image: int = 0
+    # The head's context also gets the predicted key points and the normalised proprio
+    # as they are: the experts move the TCP towards an object, a difference of the two
+    # that an MLP forms from raw coordinates far more easily than from 32 embedded
+    # keypoints and a transformer state (v3 runs: 0.6 cm median localisation on demo
+    # frames, yet the arm stopped 5-10 cm from the cup).
+    aux_in_context: bool = False
 
     def __post_init__(self) -> None:
+        if self.aux_in_context and not self.aux_points:
+            raise ValueError("aux_in_context needs aux_points > 0")
         if self.keypoint_image and (self.keypoint_image % self.image_size or not self.keypoints):
             raise ValueError(f"keypoint_image {self.keypoint_image} must be a multiple of "
                              f"image_size {self.image_size}, with keypoints > 0")
@@ -139,6 +147,7 @@ class TrunkOutput:
     language: Tensor
     language_mask: Tensor
     keypoint_xy: Tensor | None = None  # (B, 2K) in [-1, 1]; None without keypoints
+    key_points: Tensor | None = None  # (B, 3 * aux_points) predicted, normalised
 
 
 def _time_embedding(t: Tensor, dim: int) -> Tensor:
@@ -187,6 +196,9 @@ class VLAModel(nn.Module):
                                        activation="gelu", batch_first=True, norm_first=True)
             for _ in range(cfg.n_layers))
         self.final_norm = nn.LayerNorm(d)
+        # Auxiliary: normalised key-point positions from the keypoint coordinates.
+        self.aux_head = (nn.Sequential(nn.Linear(2 * k, 256), nn.GELU(), nn.Linear(256, 3 * cfg.aux_points))
+                         if cfg.aux_points else None)
         flat = cfg.chunk * cfg.action_dim
         head: list[nn.Module] = []
         width = flat + cfg.time_dim + self.context_dim
@@ -195,13 +207,12 @@ class VLAModel(nn.Module):
             width = cfg.head_hidden
         head.append(nn.Linear(width, flat))
         self.head = nn.Sequential(*head)
-        # Auxiliary: normalised key-point positions from the keypoint coordinates.
-        self.aux_head = (nn.Sequential(nn.Linear(2 * k, 256), nn.GELU(), nn.Linear(256, 3 * cfg.aux_points))
-                         if cfg.aux_points else None)
 
     @property
     def context_dim(self) -> int:
-        return (3 if self.cfg.keypoints else 2) * self.cfg.d_model
+        cfg = self.cfg
+        extra = 3 * cfg.aux_points + cfg.state_dim if cfg.aux_in_context else 0
+        return (3 if cfg.keypoints else 2) * cfg.d_model + extra
 
     def _keypoint_xy(self, fine: Tensor) -> Tensor:
         """(B, C, S/2, S/2) stride-2 features -> (B, 2K): the K expected (x, y) in [-1, 1]
@@ -245,10 +256,13 @@ class VLAModel(nn.Module):
             xy = self._keypoint_xy(self.keypoint_stem(x_in) if self.keypoint_stem is not None
                                    else fine)
             parts.append(self.keypoint_proj(xy.to(fine.dtype)).to(x.dtype))
+        points = self.aux_head(xy) if self.aux_head is not None and xy is not None else None
+        if cfg.aux_in_context and points is not None:
+            parts += [points.to(x.dtype), state.to(x.dtype)]
         context = torch.cat(parts, dim=-1)
         return TrunkOutput(context=context, visual=tapped[:, :nv],
                            language=tapped[:, nv: nv + nw], language_mask=word_mask,
-                           keypoint_xy=xy)
+                           keypoint_xy=xy, key_points=points)
 
     def velocity(self, x_t: Tensor, t: Tensor, context: Tensor) -> Tensor:
         """x_t (B, H, A) noisy normalised chunk; t (B,) in [0, 1]; context (B, C) -> (B, H, A)."""
@@ -278,8 +292,8 @@ class VLAModel(nn.Module):
         err = (self.velocity(x_t, t, ctx).float() - (target - noise)) ** 2
         weight = torch.where(action_valid, 1.0, 0.5).repeat(n, 1)[:, :, None]
         loss = (err * weight).sum() / (weight.sum() * self.cfg.action_dim)
-        if env is not None and self.aux_head is not None and out.keypoint_xy is not None:
-            pred = self.aux_head(out.keypoint_xy).float()
+        if env is not None and out.key_points is not None:
+            pred = out.key_points.float()
             have = torch.isfinite(env)
             if bool(have.any()):
                 diff = torch.where(have, pred - torch.nan_to_num(env), torch.zeros_like(pred))

@@ -133,3 +133,17 @@ def test_a_separate_keypoint_stem_reads_the_full_size_input() -> None:
     assert not torch.allclose(same.keypoint_xy, out.keypoint_xy)  # the keypoints see pixels
     with pytest.raises(ValueError, match="multiple of image_size"):
         VLAConfig(**{**cfg.to_json(), "keypoint_image": 24})
+
+
+def test_aux_in_context_hands_the_head_the_predicted_points_and_proprio() -> None:
+    torch.manual_seed(0)
+    cfg = VLAConfig(**{**TINY.to_json(), "stem_channels": (8, 16), "aux_points": 2,
+                       "aux_in_context": True})
+    m = VLAModel(cfg).eval()
+    out = m.trunk(**_inputs(3, cfg))
+    assert out.key_points is not None and out.key_points.shape == (3, 6)
+    assert out.context.shape == (3, 3 * 32 + 6 + 8)
+    torch.testing.assert_close(out.context[:, 96:102], out.key_points)
+    torch.testing.assert_close(out.context[:, 102:], _inputs(3, cfg)["state"])
+    with pytest.raises(ValueError, match="aux_points"):
+        VLAConfig(**{**TINY.to_json(), "stem_channels": (8, 16), "aux_in_context": True})
