@@ -16,6 +16,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from vlaconf.confidence.tap import FeatureTap
@@ -84,12 +85,7 @@ class BuiltinVLA:
         state = obs.state
         norm = self.ckpt.norm
         base = plan_start(obs, None)  # the target in force, as the demos' chunks start
-        if self._kin is None:
-            feats = state.astype(np.float32)
-        else:
-            pos, rot = self._kin.poses(state[:7])
-            base_pos, _ = self._kin.poses(base)
-            feats = self._kin.state_features(state, pos, rot, base_pos)[0]
+        feats = proprio_features(self._kin, state[None], base[None])[0]
         s = torch.from_numpy(norm.norm_state(feats))[None]
         out = self.model.trunk(self._image(obs), self._words, self._mask, s)
         normed = self.model.sample(out.context, self.flow_steps, generator=self._gen)[0].numpy()
@@ -112,3 +108,15 @@ def kinematics(robot: str) -> TcpKinematics:
 
     desc = load_robot(robot)
     return TcpKinematics(desc.build_pinocchio(), desc.tcp_frame, rest=np.asarray(desc.home))
+
+
+def proprio_features(kin: TcpKinematics | None, state: npt.ArrayLike, base: npt.ArrayLike
+                     ) -> npt.NDArray[np.float32]:
+    """The model's proprio input: states (N, 8) [rad x7, m] and the targets in force (N, 7)
+    -> (N, 8) as recorded (joint_delta, `kin` None) or (N, 20) with the TCP pose and lag."""
+    s = np.asarray(state, np.float32).reshape(-1, 8)
+    if kin is None:
+        return s
+    pos, rot = kin.poses(s[:, :7])
+    base_pos, _ = kin.poses(base)
+    return kin.state_features(s, pos, rot, base_pos)

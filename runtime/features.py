@@ -47,8 +47,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from vlaconf.confidence.estimator import Estimator, pool
 from vlaconf.policies.base import Observation, PolicyOutput
+from vlaconf.policies.builtin_vla import kinematics, proprio_features
 from vlaconf.policies.vla_checkpoint import VLACheckpoint, VLACheckpointError, load
-from vlaconf.policies.vla_data import resize
+from vlaconf.policies.vla_data import commanded_joints, resize
 from vlaconf.runtime.chunks import ChunkSchedule
 from vlaconf.runtime.config import LoopConfig, load_loop_config
 from vlaconf.runtime.dataset_reader import DatasetReader
@@ -212,22 +213,26 @@ class Trunk:
         self.ckpt = ckpt
         self.model = ckpt.model.eval()
         self.dims = TapDims(visual=self.model.cfg.d_model, language=self.model.cfg.d_model)
+        self.kin = kinematics(ckpt.robot) if self.model.cfg.action_space == "tcp_delta" else None
 
     def image(self, frame: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
         """(H, W, 3) camera or recorded frame -> (S, S, 3), as `BuiltinVLA._image` does."""
         w, h = self.ckpt.record_size
         if frame.shape[0] > h and frame.shape[1] > w:
             frame = np.asarray(cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA), np.uint8)
-        return resize(frame, self.model.cfg.image_size)
+        return resize(frame, self.model.cfg.input_size)
 
     @torch.inference_mode()
-    def pooled(self, images: npt.NDArray[np.uint8], states: F32, instruction: str) -> tuple[F32, F32]:
-        """images (N, S, S, 3) uint8, states (N, 8) [rad x7, m] -> pooled (N, D_v), (N, D_l)."""
+    def pooled(self, images: npt.NDArray[np.uint8], states: F32, instruction: str,
+               base: F32 | None = None) -> tuple[F32, F32]:
+        """images (N, S, S, 3) uint8, states (N, 8) [rad x7, m], base (N, 7) the targets in
+        force (default: the measured joints) -> pooled (N, D_v), (N, D_l)."""
         cfg = self.model.cfg
+        base = states[:, :7] if base is None else base
         words, mask = self.ckpt.vocab.encode(instruction, cfg.max_words)
         n = len(images)
         img = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
-        s = torch.from_numpy(self.ckpt.norm.norm_state(states))
+        s = torch.from_numpy(self.ckpt.norm.norm_state(proprio_features(self.kin, states, base)))
         out = self.model.trunk(img, torch.from_numpy(words)[None].expand(n, -1),
                                torch.from_numpy(mask)[None].expand(n, -1), s)
         vis, lang = out.visual.float().numpy(), out.language.float().numpy()
@@ -290,14 +295,15 @@ def extract(policy: str | Path, dataset: str | Path, out: str | Path, *, schedul
             cols = reader.read_steps(info.index)
             origins = _origins(cols, info, schedule, loop, trunk.model.cfg.chunk)
             frames = reader.read_frames(info.index, key)
+            state = cols["observation.state"].astype(np.float32)
+            base = commanded_joints(state, cols["action"].astype(np.float32))
             unique = np.unique(origins)
             vis = np.zeros((info.length, trunk.dims.visual), np.float32)
             lang = np.zeros((info.length, trunk.dims.language), np.float32)
             for i in range(0, len(unique), batch):
                 sel = unique[i: i + batch]
                 imgs = np.stack([trunk.image(frames[o]) for o in sel])
-                pv, pl = trunk.pooled(imgs, cols["observation.state"][sel].astype(np.float32),
-                                      info.instruction)
+                pv, pl = trunk.pooled(imgs, state[sel], info.instruction, base[sel])
                 for j, o in enumerate(sel):
                     rows = origins == o
                     vis[rows], lang[rows] = pv[j], pl[j]
