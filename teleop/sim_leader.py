@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vlaconf.policies.base import Observation, Policy
+from vlaconf.policies.ik import IKError
 from vlaconf.teleop.leader import FloatArray, LeaderError, LeaderReading, OperatorIntent, check_fresh
 
 
@@ -67,6 +68,7 @@ class SimLeader:
         self._teleop_steps = 0
         self._plan: tuple[int, FloatArray] | None = None  # (step of row 0, rows (H, 8))
         self.plans = 0  # expert chunks planned (for reports and tests)
+        self.expert_failures = 0  # chunks the expert could not plan (IK found no solution)
 
     # --- Leader protocol ----------------------------------------------------------------
 
@@ -145,7 +147,15 @@ class SimLeader:
         if self._plan is None or i >= self.config.execute_steps or i >= len(self._plan[1]):
             dq = np.zeros(7) if self._q_prev is None else (self._q - self._q_prev) / self._period()
             view = dataclasses.replace(obs, q=self._q.copy(), dq=dq)
-            rows = np.asarray(self.expert.infer(view).actions, dtype=np.float64)
+            try:
+                rows = np.asarray(self.expert.infer(view).actions, dtype=np.float64)
+            except IKError:
+                # The operator cannot move the leader where the expert wants it (the arm was
+                # left near its reach limit): the leader stops, its reading goes stale, and
+                # the supervisor's leader-stale rule ends the handoff; the run goes on.
+                self.expert_failures += 1
+                self._plan = None
+                return
             self._plan, i = (step, rows), 0
             self.plans += 1
         rows = self._plan[1]

@@ -129,3 +129,32 @@ def test_engage_offset_is_applied_at_the_claim(stack: SimStack, robot: RobotDesc
     follower, lead = asyncio.run(run())
     assert leader.claimed
     np.testing.assert_allclose(lead - follower, 0.3)
+
+
+class _Unreachable:
+    """The real expert, except that its IK finds no solution from the 4th chunk on."""
+
+    def __init__(self, inner: object) -> None:
+        self.inner, self.calls = inner, 0
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.inner, name)
+
+    def infer(self, obs: Observation) -> object:
+        from vlaconf.policies.ik import IKError
+
+        self.calls += 1
+        if self.calls > 3:
+            raise IKError("IK did not converge to [0.72, 0.32, 0.11]")
+        return self.inner.infer(obs)  # type: ignore[attr-defined]
+
+
+def test_an_expert_without_an_ik_solution_leaves_the_leader_stale(stack: SimStack,
+                                                                  robot: RobotDescription) -> None:
+    expert = _Unreachable(build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame))
+    leader = SimLeader(expert, SimLeaderConfig(reaction_delay_s=0.0))  # type: ignore[arg-type]
+    # The leader stops where the last plan ended and its reading ages: the supervisor's
+    # leader-stale rule (0.5 s) then ends the handoff; nothing raises out of `observe`.
+    with pytest.raises(LeaderStaleError, match="old"):
+        asyncio.run(drive(stack, leader, ["alert", "engaging"] + ["teleop"] * 60))
+    assert leader.expert_failures >= 1 and leader.plans == 3
