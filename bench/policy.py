@@ -1,7 +1,7 @@
 """Built-in VLA: inference latency of one chunk on one thread, and closed-loop success in sim.
 
     python bench/policy.py [--checkpoint CKPT] [--episodes 50] [--seed 0] [--tasks T ...]
-                           [--flow-steps 10] [--iters 200] [--no-episodes]
+                           [--flow-steps 10] [--iters 200] [--no-episodes] [--workers 1]
 
 Prints `policy_infer_p50_ms=`, `policy_infer_p99_ms=` (one `infer` call: 1280x720 frame
 resize, trunk once, `--flow-steps` Euler steps, de-normalisation; batch 1, one torch
@@ -10,12 +10,14 @@ episodes of the standard suite through the real control loop (one line per task 
 checkpoint was trained on, or `--tasks`). Without a checkpoint the latency is measured on
 the default-size model with random weights (same cost) and no episodes are run.
 The issue's target band is 50-90 % per task; a rate outside it is printed as measured.
+`--workers N` runs the seeds in N processes (one sim and one torch thread each).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import multiprocessing as mp
 import time
 from pathlib import Path
 
@@ -35,8 +37,10 @@ def random_checkpoint() -> VLACheckpoint:
     """The default-size model with random weights (the same cost as a trained one)."""
     cfg = VLAConfig()
     z8, o8 = np.zeros(8, np.float32), np.ones(8, np.float32)
-    norm = Normaliser(state_mean=z8, state_std=o8, action_mean=np.zeros((cfg.chunk, 8), np.float32),
-                      action_std=np.full((cfg.chunk, 8), 0.01, np.float32),
+    s, a = cfg.state_dim, cfg.action_dim
+    norm = Normaliser(state_mean=np.zeros(s, np.float32), state_std=np.ones(s, np.float32),
+                      action_mean=np.zeros((cfg.chunk, a), np.float32),
+                      action_std=np.full((cfg.chunk, a), 0.01, np.float32),
                       action_low=z8 - 3, action_high=o8 + 2)
     torch.manual_seed(0)
     return VLACheckpoint(model=VLAModel(cfg).eval(), vocab=Vocab.from_tasks(), norm=norm,
@@ -61,8 +65,9 @@ def bench_infer(ckpt: VLACheckpoint, flow_steps: int, iters: int) -> tuple[float
     return float(np.percentile(times, 50)), float(np.percentile(times, 99))
 
 
-def run_task(ckpt: VLACheckpoint, task_name: str, episodes: int, seed: int,
-             flow_steps: int) -> tuple[float, list[int]]:
+def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], flow_steps: int,
+              progress: bool = True) -> list[int]:
+    """Run one lockstep episode per seed; returns the failed seeds."""
     from vlaconf.drivers.description import load_robot
     from vlaconf.runtime.config import LoopConfig
     from vlaconf.runtime.episode import EpisodeSpec
@@ -70,6 +75,9 @@ def run_task(ckpt: VLACheckpoint, task_name: str, episodes: int, seed: int,
     from vlaconf.runtime.sim_stack import build_sim_stack
     from vlaconf.sim.task_config import load_task
 
+    torch.set_num_threads(1)
+    if isinstance(ckpt, Path):
+        ckpt = load(ckpt)
     robot, task = load_robot("fr3"), load_task(task_name)
     cfg = LoopConfig()
     stack = build_sim_stack(robot, task, cfg, realtime=False)
@@ -78,19 +86,35 @@ def run_task(ckpt: VLACheckpoint, task_name: str, episodes: int, seed: int,
                        policy=policy, clock=stack.clock, env=stack.env, config=cfg)
     failed: list[int] = []
     try:
-        with Progress(transient=True) as bar:
-            job = bar.add_task(f"{task_name} builtin VLA", total=episodes)
-            for i in range(episodes):
-                spec = EpisodeSpec(index=i, seed=seed + i, task=task.name,
-                                   instruction=task.instruction_for(seed + i),
+        with Progress(transient=True, disable=not progress) as bar:
+            job = bar.add_task(f"{task_name} builtin VLA", total=len(seeds))
+            for i, seed in enumerate(seeds):
+                spec = EpisodeSpec(index=i, seed=seed, task=task.name,
+                                   instruction=task.instruction_for(seed),
                                    start_pose=robot.home, time_limit_s=task.time_limit_s)
                 result = asyncio.run(loop.run_episode(spec))
                 if not result.success:
-                    failed.append(seed + i)
+                    failed.append(seed)
                 bar.advance(job)
     finally:
         loop.close()
         stack.close()
+    return failed
+
+
+def _run_part(args: tuple[Path, str, list[int], int]) -> list[int]:
+    return run_seeds(*args, progress=False)
+
+
+def run_task(ckpt: VLACheckpoint, path: Path, task_name: str, episodes: int, seed: int,
+             flow_steps: int, workers: int) -> tuple[float, list[int]]:
+    seeds = list(range(seed, seed + episodes))
+    if workers <= 1:
+        failed = run_seeds(ckpt, task_name, seeds, flow_steps)
+    else:
+        parts = [(path, task_name, seeds[i::workers], flow_steps) for i in range(workers)]
+        with mp.get_context("spawn").Pool(workers) as pool:
+            failed = sorted(f for part in pool.map(_run_part, parts) for f in part)
     return 1.0 - len(failed) / episodes, failed
 
 
@@ -103,6 +127,7 @@ def main() -> None:
     p.add_argument("--flow-steps", type=int, default=10)
     p.add_argument("--iters", type=int, default=200)
     p.add_argument("--no-episodes", action="store_true")
+    p.add_argument("--workers", type=int, default=1, help="processes for the episodes")
     args = p.parse_args()
     torch.set_num_threads(1)
     ckpt = load(args.checkpoint) if args.checkpoint else random_checkpoint()
@@ -116,7 +141,8 @@ def main() -> None:
     tasks = args.tasks or list(ckpt.train.get("tasks", []))
     for name in tasks:
         t0 = time.perf_counter()
-        rate, failed = run_task(ckpt, name, args.episodes, args.seed, args.flow_steps)
+        rate, failed = run_task(ckpt, args.checkpoint, name, args.episodes, args.seed,
+                                args.flow_steps, args.workers)
         print(f"policy_success_rate_{name}={rate:.3f}")
         band = "inside" if 0.5 <= rate <= 0.9 else "OUTSIDE"
         print(f"# {name}: {args.episodes} episodes from seed {args.seed} in "

@@ -63,14 +63,14 @@ class VLAConfig:
     keypoints: int = 32
     # "tcp_delta" (v3): proprio adds the TCP pose and chunks are TCP motions relative to it
     # (`vla_kinematics`); "joint_delta" (v2): joint states, joint-delta chunks.
-    action_space: str = "joint_delta"
+    action_space: str = "tcp_delta"
     # Task key points the first keypoints are trained to locate (auxiliary loss from the
     # demos' observation.environment_state; 0 = off). Unused at inference.
-    aux_points: int = 0
+    aux_points: int = 4
     # Input size [px] of a separate keypoint stem (0 = keypoints from the token stem's first
     # block at image_size). At 128 px the stride-2 keypoint map is 64 x 64 cells, 3 cm of
     # table each instead of 6 cm at 64 px; the token stem then sees the input 2x2-averaged.
-    keypoint_image: int = 0
+    keypoint_image: int = 128
     # The head's context also gets the predicted key points and the normalised proprio
     # as they are: the experts move the TCP towards an object, a difference of the two
     # that an MLP forms from raw coordinates far more easily than from 32 embedded
@@ -130,7 +130,8 @@ class VLAConfig:
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown model field {unknown[0]!r}")
-        kw = dict(d)
+        # Fields added with v3 whose defaults changed: a header without them is a v2 model.
+        kw = {"action_space": "joint_delta", "aux_points": 0, "keypoint_image": 0, **d}
         if "stem_channels" in kw:
             kw["stem_channels"] = tuple(kw["stem_channels"])
         return cls(**kw)

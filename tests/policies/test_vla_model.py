@@ -9,7 +9,7 @@ from vlaconf.policies.vla_model import VLAConfig, VLAModel
 
 TINY = VLAConfig(image_size=16, stem_channels=(8, 16), d_model=32, n_layers=2, n_heads=2,
                  ff_mult=2, vocab_size=20, max_words=6, chunk=16, head_hidden=256, time_dim=16,
-                 tap_layer=1)
+                 tap_layer=1, action_space="joint_delta", aux_points=0, keypoint_image=0)
 
 
 def _inputs(b: int, cfg: VLAConfig = TINY, seed: int = 0) -> dict[str, torch.Tensor]:
