@@ -66,7 +66,7 @@ def bench_infer(ckpt: VLACheckpoint, flow_steps: int, iters: int) -> tuple[float
 
 
 def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], flow_steps: int,
-              progress: bool = True) -> list[int]:
+              progress: bool = True, noise_scale: float = 1.0) -> list[int]:
     """Run one lockstep episode per seed; returns the failed seeds."""
     from vlaconf.drivers.description import load_robot
     from vlaconf.runtime.config import LoopConfig
@@ -81,7 +81,7 @@ def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], flow
     robot, task = load_robot("fr3"), load_task(task_name)
     cfg = LoopConfig()
     stack = build_sim_stack(robot, task, cfg, realtime=False)
-    policy = BuiltinVLA(ckpt, flow_steps=flow_steps, threads=1)
+    policy = BuiltinVLA(ckpt, flow_steps=flow_steps, threads=1, noise_scale=noise_scale)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
                        policy=policy, clock=stack.clock, env=stack.env, config=cfg)
     failed: list[int] = []
@@ -102,17 +102,19 @@ def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], flow
     return failed
 
 
-def _run_part(args: tuple[Path, str, list[int], int]) -> list[int]:
-    return run_seeds(*args, progress=False)
+def _run_part(args: tuple[Path, str, list[int], int, float]) -> list[int]:
+    path, task, seeds, flow_steps, noise = args
+    return run_seeds(path, task, seeds, flow_steps, progress=False, noise_scale=noise)
 
 
 def run_task(ckpt: VLACheckpoint, path: Path, task_name: str, episodes: int, seed: int,
-             flow_steps: int, workers: int) -> tuple[float, list[int]]:
+             flow_steps: int, workers: int, noise_scale: float = 1.0) -> tuple[float, list[int]]:
     seeds = list(range(seed, seed + episodes))
     if workers <= 1:
-        failed = run_seeds(ckpt, task_name, seeds, flow_steps)
+        failed = run_seeds(ckpt, task_name, seeds, flow_steps, noise_scale=noise_scale)
     else:
-        parts = [(path, task_name, seeds[i::workers], flow_steps) for i in range(workers)]
+        parts = [(path, task_name, seeds[i::workers], flow_steps, noise_scale)
+                 for i in range(workers)]
         with mp.get_context("spawn").Pool(workers) as pool:
             failed = sorted(f for part in pool.map(_run_part, parts) for f in part)
     return 1.0 - len(failed) / episodes, failed
@@ -128,6 +130,8 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=200)
     p.add_argument("--no-episodes", action="store_true")
     p.add_argument("--workers", type=int, default=1, help="processes for the episodes")
+    p.add_argument("--noise-scale", type=float, default=1.0,
+                   help="the flow's starting noise (0 = from the origin)")
     args = p.parse_args()
     torch.set_num_threads(1)
     ckpt = load(args.checkpoint) if args.checkpoint else random_checkpoint()
@@ -142,7 +146,7 @@ def main() -> None:
     for name in tasks:
         t0 = time.perf_counter()
         rate, failed = run_task(ckpt, args.checkpoint, name, args.episodes, args.seed,
-                                args.flow_steps, args.workers)
+                                args.flow_steps, args.workers, args.noise_scale)
         print(f"policy_success_rate_{name}={rate:.3f}")
         band = "inside" if 0.5 <= rate <= 0.9 else "OUTSIDE"
         print(f"# {name}: {args.episodes} episodes from seed {args.seed} in "

@@ -31,10 +31,16 @@ from .vla_kinematics import TcpKinematics
 class BuiltinVLA:
     """checkpoint: path or loaded checkpoint; flow_steps: Euler steps per chunk;
     threads: torch intra-op threads to set (None = leave torch's setting);
-    gripper_threshold: closure above it is sent as 1 (closed), else 0 (None = as sampled)."""
+    gripper_threshold: closure above it is sent as 1 (closed), else 0 (None = as sampled);
+    noise_scale: the flow's starting noise (1 = as trained; 0 = from the origin, the same
+    chunk for the same observation: 4/20 on the cup against 0/20 at 1, docs/policy.md)."""
 
     def __init__(self, checkpoint: str | Path | VLACheckpoint, *, flow_steps: int = 10,
-                 threads: int | None = None, gripper_threshold: float | None = 0.5):
+                 threads: int | None = None, gripper_threshold: float | None = 0.5,
+                 noise_scale: float = 1.0):
+        if not 0.0 <= noise_scale <= 1.0:
+            raise ValueError(f"noise_scale must be in [0, 1], got {noise_scale}")
+        self.noise_scale = noise_scale
         if flow_steps < 1:
             raise ValueError(f"flow_steps must be >= 1, got {flow_steps}")
         self.ckpt = checkpoint if isinstance(checkpoint, VLACheckpoint) else load(checkpoint)
@@ -88,7 +94,8 @@ class BuiltinVLA:
         feats = proprio_features(self._kin, state[None], base[None])[0]
         s = torch.from_numpy(norm.norm_state(feats))[None]
         out = self.model.trunk(self._image(obs), self._words, self._mask, s)
-        normed = self.model.sample(out.context, self.flow_steps, generator=self._gen)[0].numpy()
+        normed = self.model.sample(out.context, self.flow_steps, generator=self._gen,
+                                   noise_scale=self.noise_scale)[0].numpy()
         if self._kin is None:
             actions = norm.absolute(normed, state)
         else:

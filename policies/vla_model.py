@@ -302,12 +302,13 @@ class VLAModel(nn.Module):
         return loss
 
     @torch.no_grad()
-    def sample(self, context: Tensor, steps: int, generator: torch.Generator | None = None
-               ) -> Tensor:
-        """Integrate the velocity field from noise: context (B, C) -> (B, H, A) normalised."""
+    def sample(self, context: Tensor, steps: int, generator: torch.Generator | None = None,
+               noise_scale: float = 1.0) -> Tensor:
+        """Integrate the velocity field from noise: context (B, C) -> (B, H, A) normalised.
+        noise_scale scales the starting noise (0: start at the origin, one chunk per context)."""
         b = context.shape[0]
-        x = torch.randn((b, self.cfg.chunk, self.cfg.action_dim), generator=generator,
-                        device=context.device)
+        x = noise_scale * torch.randn((b, self.cfg.chunk, self.cfg.action_dim),
+                                      generator=generator, device=context.device)
         dt = 1.0 / steps
         for k in range(steps):
             t = torch.full((b,), k * dt, device=context.device)

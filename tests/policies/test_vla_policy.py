@@ -158,3 +158,18 @@ def test_gripper_is_sent_open_or_closed_unless_asked_for_the_sample() -> None:
     np.testing.assert_array_equal(out[:, 7], (raw[:, 7] > 0.5).astype(float))
     np.testing.assert_array_equal(out[:, :7], raw[:, :7])
     assert len(np.unique(raw[:, 7])) > 2  # the untrained sample is not already binary
+
+
+def test_zero_noise_gives_one_chunk_per_observation() -> None:
+    ck = tiny_checkpoint()
+    a, b = BuiltinVLA(ck, flow_steps=4, noise_scale=0.0), BuiltinVLA(ck, flow_steps=4, noise_scale=0.0)
+    a.reset(instruction=INSTRUCTION, seed=1)
+    b.reset(instruction=INSTRUCTION, seed=2)
+    np.testing.assert_array_equal(a.infer(observation()).actions, b.infer(observation()).actions)
+    noisy = BuiltinVLA(ck, flow_steps=4, gripper_threshold=None)
+    noisy.reset(instruction=INSTRUCTION, seed=1)
+    plain = BuiltinVLA(ck, flow_steps=4, gripper_threshold=None, noise_scale=0.0)
+    plain.reset(instruction=INSTRUCTION, seed=1)
+    assert not np.allclose(noisy.infer(observation()).actions, plain.infer(observation()).actions)
+    with pytest.raises(ValueError, match="noise_scale"):
+        BuiltinVLA(ck, noise_scale=1.5)
