@@ -16,7 +16,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import numpy.typing as npt
 import torch
 
 from vlaconf.confidence.tap import FeatureTap
@@ -25,7 +24,7 @@ from .base import Observation, PolicyMetadata, PolicyOutput
 from .motion import plan_start
 from .vla_checkpoint import VLACheckpoint, load
 from .vla_data import resize
-from .vla_kinematics import TcpKinematics
+from .vla_kinematics import kinematics, proprio_features
 
 
 class BuiltinVLA:
@@ -108,22 +107,3 @@ class BuiltinVLA:
                          layer=self.cfg.tap_layer)
         return PolicyOutput(actions=actions, features=tap)
 
-
-def kinematics(robot: str) -> TcpKinematics:
-    """The TCP kinematics of a robot config name (the checkpoint's `robot`)."""
-    from vlaconf.drivers.description import load_robot
-
-    desc = load_robot(robot)
-    return TcpKinematics(desc.build_pinocchio(), desc.tcp_frame, rest=np.asarray(desc.home))
-
-
-def proprio_features(kin: TcpKinematics | None, state: npt.ArrayLike, base: npt.ArrayLike
-                     ) -> npt.NDArray[np.float32]:
-    """The model's proprio input: states (N, 8) [rad x7, m] and the targets in force (N, 7)
-    -> (N, 8) as recorded (joint_delta, `kin` None) or (N, 20) with the TCP pose and lag."""
-    s = np.asarray(state, np.float32).reshape(-1, 8)
-    if kin is None:
-        return s
-    pos, rot = kin.poses(s[:, :7])
-    base_pos, _ = kin.poses(base)
-    return kin.state_features(s, pos, rot, base_pos)

@@ -95,3 +95,23 @@ class TcpKinematics:
             out[k, :7] = last
             out[k, 7] = row[6]
         return out
+
+
+def kinematics(robot: str) -> TcpKinematics:
+    """The TCP kinematics of a robot config name (the checkpoint's `robot`)."""
+    from vlaconf.drivers.description import load_robot
+
+    desc = load_robot(robot)
+    return TcpKinematics(desc.build_pinocchio(), desc.tcp_frame, rest=np.asarray(desc.home))
+
+
+def proprio_features(kin: TcpKinematics | None, state: npt.ArrayLike, base: npt.ArrayLike
+                     ) -> npt.NDArray[np.float32]:
+    """The model's proprio input: states (N, 8) [rad x7, m] and the targets in force (N, 7)
+    -> (N, 8) as recorded (joint_delta, `kin` None) or (N, 20) with the TCP pose and lag."""
+    s = np.asarray(state, np.float32).reshape(-1, 8)
+    if kin is None:
+        return s
+    pos, rot = kin.poses(s[:, :7])
+    base_pos, _ = kin.poses(base)
+    return kin.state_features(s, pos, rot, base_pos)

@@ -19,7 +19,7 @@ import numpy.typing as npt
 import torch
 
 from .vla_data import ENV_SIZE, F32, DemoSet
-from .vla_kinematics import TcpKinematics
+from .vla_kinematics import TcpKinematics, proprio_features
 from .vla_vocab import Vocab
 
 
@@ -40,10 +40,10 @@ class ChunkSpace:
             self.state: F32 = demos.state
             return
         assert demos.commanded is not None
-        pos, rot = kin.poses(demos.state[:, :7])
         self._pos, self._rot = kin.poses(demos.commanded)  # the base
         self._apos, self._arot = kin.poses(demos.action[:, :7])
-        self.state = kin.state_features(demos.state, pos, rot, self._pos)
+        # The very function inference uses, so the two cannot drift apart.
+        self.state = proprio_features(kin, demos.state, demos.commanded)
 
     def targets(self, idx: npt.NDArray[np.int64]) -> F32:
         """(B,) step indices -> (B, H, A) un-normalised chunk targets."""

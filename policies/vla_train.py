@@ -82,7 +82,7 @@ def _lr(step: int, cfg: TrainConfig, frac: float) -> float:
 def _kinematics(mcfg: VLAConfig, robot: str) -> TcpKinematics | None:
     if mcfg.action_space != "tcp_delta":
         return None
-    from .builtin_vla import kinematics
+    from .vla_kinematics import kinematics
 
     return kinematics(robot)
 

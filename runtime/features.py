@@ -47,9 +47,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from vlaconf.confidence.estimator import Estimator, pool
 from vlaconf.policies.base import Observation, PolicyOutput
-from vlaconf.policies.builtin_vla import kinematics, proprio_features
 from vlaconf.policies.vla_checkpoint import VLACheckpoint, VLACheckpointError, load
 from vlaconf.policies.vla_data import commanded_joints, resize
+from vlaconf.policies.vla_kinematics import kinematics, proprio_features
 from vlaconf.runtime.chunks import ChunkSchedule
 from vlaconf.runtime.config import LoopConfig, load_loop_config
 from vlaconf.runtime.dataset_reader import DatasetReader

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vlaconf.policies.builtin_vla import kinematics
-from vlaconf.policies.vla_kinematics import TCP_ACTION_DIM, TCP_STATE_DIM, TcpKinematics
+from vlaconf.policies.vla_kinematics import TCP_ACTION_DIM, TCP_STATE_DIM, TcpKinematics, kinematics
 
 
 @pytest.fixture(scope="module")

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from vlaconf.policies.base import Observation
-from vlaconf.policies.builtin_vla import BuiltinVLA, kinematics
+from vlaconf.policies.builtin_vla import BuiltinVLA
 from vlaconf.policies.vla_checkpoint import VLACheckpoint
 from vlaconf.policies.vla_data import DemoSet, commanded_joints
-from vlaconf.policies.vla_kinematics import TcpKinematics
+from vlaconf.policies.vla_kinematics import TcpKinematics, kinematics
 from vlaconf.policies.vla_model import VLAConfig, VLAModel
 from vlaconf.policies.vla_targets import Batcher, ChunkSpace, Normaliser
 from vlaconf.policies.vla_vocab import Vocab
