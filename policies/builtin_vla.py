@@ -37,6 +37,8 @@ class BuiltinVLA:
     def __init__(self, checkpoint: str | Path | VLACheckpoint, *, flow_steps: int = 10,
                  threads: int | None = None, gripper_threshold: float | None = 0.5,
                  noise_scale: float = 1.0):
+        if gripper_threshold is not None and not 0.0 < gripper_threshold < 1.0:
+            raise ValueError(f"gripper_threshold must be in (0, 1) or None, got {gripper_threshold}")
         if not 0.0 <= noise_scale <= 1.0:
             raise ValueError(f"noise_scale must be in [0, 1], got {noise_scale}")
         self.noise_scale = noise_scale

@@ -158,6 +158,8 @@ def test_gripper_is_sent_open_or_closed_unless_asked_for_the_sample() -> None:
     np.testing.assert_array_equal(out[:, 7], (raw[:, 7] > 0.5).astype(float))
     np.testing.assert_array_equal(out[:, :7], raw[:, :7])
     assert len(np.unique(raw[:, 7])) > 2  # the untrained sample is not already binary
+    with pytest.raises(ValueError, match="gripper_threshold"):
+        BuiltinVLA(ck, gripper_threshold=1.0)  # would never close the hand
 
 
 def test_zero_noise_gives_one_chunk_per_observation() -> None:
