@@ -1,11 +1,14 @@
-"""Selective assistance in sim: the built-in VLA unassisted and assisted (VLAConf + simulated operator).
+"""Selective assistance in sim: a policy unassisted and assisted (VLAConf + simulated operator).
 
-    python bench/assist.py --policy VLA_CKPT [--estimator EST_CKPT] [--supervisor-config SUP.yaml]
+    python bench/assist.py --policy VLA_CKPT|noisy [--estimator EST_CKPT] [--supervisor-config SUP.yaml]
         [--tau T] (--seeds 0-9 | --split-json SPLIT.json) [--task cup_on_table]
-        [--record DIR] [--plot help_rate.png] [--handoffs 1]
+        [--record DIR] [--plot help_rate.png] [--handoffs 1] [--noise-scale 1] [--expert-noise RAD]
+
+`--policy` is a built-in VLA checkpoint, or `noisy`: the task's scripted expert with injected
+joint noise and its key-point feature tap (policies/noisy_expert.py, `--expert-noise`).
 
 On one fixed set of seeds, lockstep (deterministic) episodes through the real control loop:
-1. unassisted: the VLA alone (hooks: `LatestTap`, safety filter); each step's pooled features
+1. unassisted: the policy alone (hooks: `LatestTap`, safety filter); each step's pooled features
    are kept and replayed through the online estimator afterwards, giving the passive p_t;
 2. assisted (with `--estimator`): the same seeds in one session with `AssistHook` on
    `EstimatorConfidence` and the simulated teleoperator (the scripted expert on a leader
@@ -45,9 +48,10 @@ import torch
 
 from vlaconf.confidence.episodes import Episode
 from vlaconf.confidence.estimator import Estimator
+from vlaconf.policies.noisy_expert import ExpertNoise
 from vlaconf.runtime.assist_tau import online_p
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
-from vlaconf.runtime.features import LatestTap, load_estimator, policy_dims, tap_dims
+from vlaconf.runtime.features import LatestTap, load_estimator, tap_dims
 
 HELPED = ("alert", "engaging", "teleop")
 
@@ -113,7 +117,7 @@ def session(args: argparse.Namespace, seeds: list[int], *, assisted: bool, tau: 
     from vlaconf.runtime.config import load_loop_config
     from vlaconf.runtime.loop import ControlLoop
     from vlaconf.runtime.recorder import EpisodeRecorder
-    from vlaconf.runtime.sim_stack import build_sim_stack, sim_leader
+    from vlaconf.runtime.sim_stack import build_policy, build_sim_stack, sim_leader
     from vlaconf.runtime.sources import EstimatorConfidence, PreparingPolicy
     from vlaconf.sim.task_config import load_task
     from vlaconf.supervisor.config import load_supervisor_config
@@ -121,7 +125,11 @@ def session(args: argparse.Namespace, seeds: list[int], *, assisted: bool, tau: 
 
     robot, task, loop_cfg = load_robot("fr3"), load_task(args.task), load_loop_config("default")
     stack = build_sim_stack(robot, task, loop_cfg, realtime=False)
-    policy: Any = BuiltinVLA(args.policy, flow_steps=10, threads=1)
+    policy: Any
+    if args.policy == "noisy":
+        policy = build_policy("noisy", stack, robot, expert_noise=ExpertNoise(std_rad=args.expert_noise))
+    else:
+        policy = BuiltinVLA(Path(args.policy), flow_steps=10, threads=1, noise_scale=args.noise_scale)
     dims = tap_dims(policy)
     assert dims is not None
     taps = LatestTap(dims)
@@ -204,13 +212,17 @@ def plot(path: Path, minima: np.ndarray, tau: float, realised: float) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", type=Path, required=True, help="built-in VLA checkpoint")
+    p.add_argument("--policy", required=True, help="built-in VLA checkpoint, or 'noisy' (the noisy expert)")
+    p.add_argument("--expert-noise", type=float, default=ExpertNoise().std_rad,
+                   help="with --policy noisy: each joint's offset std [rad]")
     p.add_argument("--estimator", type=Path, default=None, help="calibrated VLAConf checkpoint")
     p.add_argument("--supervisor-config", default=None, help="supervisor YAML (its trigger.tau)")
     p.add_argument("--tau", type=float, default=None, help="override the config's trigger.tau")
     p.add_argument("--seeds", default=None, help="e.g. 0-9 or 3,5,8")
     p.add_argument("--split-json", type=Path, default=None, help="assist_tau's split: its test seeds")
     p.add_argument("--task", default="cup_on_table")
+    p.add_argument("--noise-scale", type=float, default=1.0,
+                   help="the VLA flow's starting noise (0 = from the origin)")
     p.add_argument("--handoffs", type=int, default=1, help="handoffs per episode (paper: 1)")
     p.add_argument("--record", type=Path, default=None, help="record to DIR/unassisted, DIR/assisted")
     p.add_argument("--plot", type=Path, default=None, help="help rate over tau PNG")
@@ -234,7 +246,7 @@ def main() -> None:
         return
     helped, _ = session(args, seeds, assisted=True, tau=tau,
                         record=None if record is None else record / "assisted")
-    est = load_estimator(args.estimator, policy_dims(args.policy))
+    est = load_estimator(args.estimator, trace.taps.dims)
     minima = passive_minima(est, trace, trigger.min_step)
     from vlaconf.confidence.metrics import auroc
 

@@ -7,10 +7,11 @@
 #
 # ROLLOUT_SEEDS (default 100-129) must not overlap the demos' seeds; HELP_RATE (default 0.2)
 # is the target fraction of episodes helped (use assist_tau --false-alarm A instead for a
-# conformal bound). Set PY (default .venv/bin/python) and TASK (default cup_on_table).
+# conformal bound). Set PY (default .venv/bin/python), TASK (default cup_on_table) and NOISE
+# (the VLA flow's starting noise scale, default 1).
 set -euo pipefail
 VLA=$1 DEMOS=$2 W=$3 SEEDS=${4:-100-129} RATE=${5:-0.2}
-PY=${PY:-.venv/bin/python} TASK=${TASK:-cup_on_table}
+PY=${PY:-.venv/bin/python} TASK=${TASK:-cup_on_table} NOISE=${NOISE:-1}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 mkdir -p "$W"
 set -x
@@ -20,14 +21,16 @@ $PY -m vlaconf.runtime.features --policy "$VLA" --dataset "$DEMOS" --out "$W/dem
 $PY -m vlaconf.confidence.cli train --demos "$W/demos_feat" --out "$W/est.safetensors"
 # 3. labelled VLA rollouts with the features the loop saw online
 #    (vlaconf-deploy --policy builtin --record DIR once its recorder has the LatestTap hook)
-$PY bench/assist.py --task "$TASK" --policy "$VLA" --seeds "$SEEDS" --record "$W/roll"
+$PY bench/assist.py --task "$TASK" --policy "$VLA" --noise-scale "$NOISE" --seeds "$SEEDS" \
+    --record "$W/roll"
 # 4. outcome-stratified split: Platt maps and tau on the calibration part, the rest held out
 $PY -m vlaconf.runtime.assist_tau --rollouts "$W/roll/unassisted" --estimator "$W/est.safetensors" \
     --out-estimator "$W/est_cal.safetensors" --out-config "$W/supervisor.yaml" \
     --help-rate "$RATE" --split-json "$W/split.json"
 # 5. the held-out seeds, unassisted and assisted (estimator + simulated teleoperator)
-$PY bench/assist.py --task "$TASK" --policy "$VLA" --estimator "$W/est_cal.safetensors" \
+$PY bench/assist.py --task "$TASK" --policy "$VLA" --noise-scale "$NOISE" \
+    --estimator "$W/est_cal.safetensors" \
     --supervisor-config "$W/supervisor.yaml" --split-json "$W/split.json" --plot "$W/help_rate.png"
 # The same assisted loop from the deploy CLI:
 #   vlaconf-deploy --task $TASK --policy builtin --checkpoint $VLA --assist \
-#       --estimator $W/est_cal.safetensors --supervisor-config $W/supervisor.yaml
+#       --noise-scale $NOISE --estimator $W/est_cal.safetensors --supervisor-config $W/supervisor.yaml

@@ -2,6 +2,7 @@
 
     python bench/policy.py [--checkpoint CKPT] [--episodes 50] [--seed 0] [--tasks T ...]
                            [--flow-steps 10] [--iters 200] [--no-episodes] [--workers 1]
+                           [--noise-scale 1] [--execute-steps 8]
 
 Prints `policy_infer_p50_ms=`, `policy_infer_p99_ms=` (one `infer` call: 1280x720 frame
 resize, trunk once, `--flow-steps` Euler steps, de-normalisation; batch 1, one torch
@@ -11,6 +12,7 @@ checkpoint was trained on, or `--tasks`). Without a checkpoint the latency is me
 the default-size model with random weights (same cost) and no episodes are run.
 The issue's target band is 50-90 % per task; a rate outside it is printed as measured.
 `--workers N` runs the seeds in N processes (one sim and one torch thread each).
+`--execute-steps N` overrides the loop's chunk rows executed per inference (default config 8).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import argparse
 import asyncio
 import multiprocessing as mp
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -65,8 +68,17 @@ def bench_infer(ckpt: VLACheckpoint, flow_steps: int, iters: int) -> tuple[float
     return float(np.percentile(times, 50)), float(np.percentile(times, 99))
 
 
-def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], flow_steps: int,
-              progress: bool = True, noise_scale: float = 1.0) -> list[int]:
+@dataclass(frozen=True, kw_only=True)
+class RunOptions:
+    """How the episodes run the policy (picklable: it travels to the worker processes)."""
+
+    flow_steps: int = 10
+    noise_scale: float = 1.0  # the flow's starting noise; 1 = as trained
+    execute_steps: int | None = None  # chunk rows per inference; None = the loop config's
+
+
+def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], opts: RunOptions,
+              progress: bool = True) -> list[int]:
     """Run one lockstep episode per seed; returns the failed seeds."""
     from vlaconf.drivers.description import load_robot
     from vlaconf.runtime.config import LoopConfig
@@ -80,8 +92,11 @@ def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], flow
         ckpt = load(ckpt)
     robot, task = load_robot("fr3"), load_task(task_name)
     cfg = LoopConfig()
+    if opts.execute_steps is not None:
+        cfg = cfg.model_copy(update={"execute_steps": opts.execute_steps})
     stack = build_sim_stack(robot, task, cfg, realtime=False)
-    policy = BuiltinVLA(ckpt, flow_steps=flow_steps, threads=1, noise_scale=noise_scale)
+    policy = BuiltinVLA(ckpt, flow_steps=opts.flow_steps, threads=1,
+                        noise_scale=opts.noise_scale)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
                        policy=policy, clock=stack.clock, env=stack.env, config=cfg)
     failed: list[int] = []
@@ -102,19 +117,18 @@ def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], flow
     return failed
 
 
-def _run_part(args: tuple[Path, str, list[int], int, float]) -> list[int]:
-    path, task, seeds, flow_steps, noise = args
-    return run_seeds(path, task, seeds, flow_steps, progress=False, noise_scale=noise)
+def _run_part(args: tuple[Path, str, list[int], RunOptions]) -> list[int]:
+    path, task, seeds, opts = args
+    return run_seeds(path, task, seeds, opts, progress=False)
 
 
 def run_task(ckpt: VLACheckpoint, path: Path, task_name: str, episodes: int, seed: int,
-             flow_steps: int, workers: int, noise_scale: float = 1.0) -> tuple[float, list[int]]:
+             opts: RunOptions, workers: int) -> tuple[float, list[int]]:
     seeds = list(range(seed, seed + episodes))
     if workers <= 1:
-        failed = run_seeds(ckpt, task_name, seeds, flow_steps, noise_scale=noise_scale)
+        failed = run_seeds(ckpt, task_name, seeds, opts)
     else:
-        parts = [(path, task_name, seeds[i::workers], flow_steps, noise_scale)
-                 for i in range(workers)]
+        parts = [(path, task_name, seeds[i::workers], opts) for i in range(workers)]
         with mp.get_context("spawn").Pool(workers) as pool:
             failed = sorted(f for part in pool.map(_run_part, parts) for f in part)
     return 1.0 - len(failed) / episodes, failed
@@ -132,7 +146,11 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=1, help="processes for the episodes")
     p.add_argument("--noise-scale", type=float, default=1.0,
                    help="the flow's starting noise (0 = from the origin)")
+    p.add_argument("--execute-steps", type=int, default=None,
+                   help="chunk rows executed per inference (default: the loop config's)")
     args = p.parse_args()
+    opts = RunOptions(flow_steps=args.flow_steps, noise_scale=args.noise_scale,
+                      execute_steps=args.execute_steps)
     torch.set_num_threads(1)
     ckpt = load(args.checkpoint) if args.checkpoint else random_checkpoint()
     p50, p99 = bench_infer(ckpt, args.flow_steps, args.iters)
@@ -146,7 +164,7 @@ def main() -> None:
     for name in tasks:
         t0 = time.perf_counter()
         rate, failed = run_task(ckpt, args.checkpoint, name, args.episodes, args.seed,
-                                args.flow_steps, args.workers, args.noise_scale)
+                                opts, args.workers)
         print(f"policy_success_rate_{name}={rate:.3f}")
         band = "inside" if 0.5 <= rate <= 0.9 else "OUTSIDE"
         print(f"# {name}: {args.episodes} episodes from seed {args.seed} in "

@@ -21,9 +21,11 @@ from vlaconf.drivers.base import DriverError
 from vlaconf.drivers.description import RobotDescription, load_robot
 from vlaconf.policies.base import Policy
 from vlaconf.policies.experts import build_expert
+from vlaconf.policies.noisy_expert import ExpertNoise
 from vlaconf.policies.vla_checkpoint import VLACheckpointError
 from vlaconf.runtime.assist import AssistHook
-from vlaconf.runtime.cli_args import parser
+from vlaconf.runtime.assist_profile import apply_defaults, describe
+from vlaconf.runtime.cli_args import check, parser
 from vlaconf.runtime.cli_telemetry import TelemetryStack, open_telemetry, validate
 from vlaconf.runtime.config import LoopConfig, load_loop_config
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepSink
@@ -95,7 +97,8 @@ def _build(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConf
     """The robot side (sim in-process, or the real driver over the libfranka protocol)."""
     if args.robot == "sim":
         stack = build_sim_stack(robot, task, loop_cfg, realtime=args.realtime)
-        return stack, build_policy(args.policy, stack, robot, args.checkpoint)
+        return stack, build_policy(args.policy, stack, robot, args.checkpoint, args.noise_scale,
+                                   ExpertNoise(std_rad=args.expert_noise))
     from vlaconf.runtime.hw_stack import build_hw_policy, build_hw_stack
 
     l515 = None
@@ -113,7 +116,7 @@ def _build(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConf
 
 
 def _assist(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDescription,
-            control: ControlPlane | None = None) -> AssistSpec | None:
+            policy: Policy, control: ControlPlane | None = None) -> AssistSpec | None:
     if not args.assist:
         return None
     from vlaconf.runtime.sources import ScheduledConfidence
@@ -124,11 +127,11 @@ def _assist(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDes
 
         source = ExpertAgreement(args.expert_trigger)
     elif args.estimator is not None:
-        from vlaconf.runtime.features import load_estimator, policy_dims
+        from vlaconf.runtime.features import load_estimator, tap_dims
         from vlaconf.runtime.sources import EstimatorConfidence
 
         try:  # widths and calibration checked here, before the first step
-            est = load_estimator(args.estimator, policy_dims(args.checkpoint))
+            est = load_estimator(args.estimator, tap_dims(policy))
         except ValueError as exc:
             raise ConfigError("--estimator", "", str(exc)) from exc
         source = EstimatorConfidence(est)
@@ -219,7 +222,7 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
             sup = load_supervisor_config(args.supervisor_config)
             tel = open_telemetry(args, robot.name, sup.handoff.leader_stale_s)
         control = None if tel is None else tel.control
-        assist = _assist(args, stack, robot, control)
+        assist = _assist(args, stack, robot, policy, control)
         if assist is not None and isinstance(assist.source, EstimatorConfidence):
             policy = PreparingPolicy(policy, assist.source)  # Estimator.prepare off the loop
         tapped = None
@@ -313,43 +316,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     console = Console(highlight=False, soft_wrap=True)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR,
                         format="%(levelname)s %(name)s: %(message)s")
-    if args.episodes < 1:
-        print("error: --episodes must be at least 1", file=sys.stderr)
+    try:
+        profile = apply_defaults(args)
+    except ConfigError as exc:  # a broken shipped profile: nothing moved
+        print(f"config error: {exc}", file=sys.stderr)
         return 2
-    sources = [args.trigger_script, args.expert_trigger, args.estimator]
-    if args.assist and sum(s is not None for s in sources) != 1:
-        print("error: --assist needs exactly one confidence source: --estimator CKPT (VLAConf on "
-              "the built-in VLA's features), --trigger-script WINDOWS (scheduled low readings) "
-              "or --expert-trigger RAD (sim: disagreement with the scripted expert)",
-              file=sys.stderr)
-        return 2
-    if args.estimator is not None and (not args.assist or args.policy != "builtin"):
-        print("error: --estimator needs --assist and --policy builtin (a policy with features)",
-              file=sys.stderr)
-        return 2
-    bad = validate(args)
+    bad = check(args) or validate(args)
     if bad is not None:
         print(f"error: {bad}", file=sys.stderr)
         return 2
-    if args.collect and (args.assist or args.record is None):
-        print("error: --collect runs unassisted episodes for calibration: it needs --record DIR "
-              "and no --assist", file=sys.stderr)
-        return 2
-    if args.expert_trigger is not None and not args.assist:
-        print("error: --expert-trigger needs --assist", file=sys.stderr)
-        return 2
-    if args.assist and args.leader == "gello" and (args.leader_port is None
-                                                   or args.gello_calibration is None):
-        print("error: --leader gello needs --leader-port and --gello-calibration", file=sys.stderr)
-        return 2
-    if (args.policy == "builtin") != (args.checkpoint is not None):
-        print("error: --policy builtin needs --checkpoint, and --checkpoint needs --policy builtin",
-              file=sys.stderr)
-        return 2
-    if (args.robot == "fr3") != (args.robot_ip is not None):
-        print("error: --robot fr3 needs --robot-ip, and --robot-ip needs --robot fr3",
-              file=sys.stderr)
-        return 2
+    if profile is not None:
+        console.print(describe(profile, args))
     try:
         results = asyncio.run(run(args, console))
     except ConfigError as exc:

@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
+
+from vlaconf.policies.noisy_expert import ExpertNoise
 from vlaconf.runtime.cli_telemetry import add_arguments
 from vlaconf.runtime.sim_stack import POLICIES
 
@@ -41,11 +44,22 @@ def parser() -> argparse.ArgumentParser:
                    help="with --robot fr3: a real robot, no HIL server (success is unlabelled)")
     p.add_argument("--realtime", action="store_true",
                    help="run on the wall clock (physics on its own thread) instead of lockstep")
-    p.add_argument("--policy", default="scripted", choices=POLICIES,
-                   help="policy to run: scripted (default, the task's scripted expert) or builtin "
-                        "(the built-in VLA; no trained checkpoint ships yet, see docs/policy.md)")
+    p.add_argument("--policy", default=None, choices=POLICIES,
+                   help="policy to run (default: the task's shipped assist profile, "
+                        "configs/assist/<task>.yaml, else scripted): scripted (the task's scripted "
+                        "expert), noisy (the "
+                        "expert with injected joint noise and a key-point feature tap, the stand-in "
+                        "until the built-in VLA covers the task) or builtin (the built-in VLA; no "
+                        "trained checkpoint ships yet, see docs/policy.md)")
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="with --policy builtin: the built-in VLA's checkpoint (vlaconf-policy train)")
+    p.add_argument("--expert-noise", type=float, default=None, metavar="RAD",
+                   help="with --policy noisy: each joint's offset std [rad] (an Ornstein-Uhlenbeck "
+                        f"path, {ExpertNoise().tau_s:g} s correlation; policies/noisy_expert.py; "
+                        f"default: the profile's, else {ExpertNoise().std_rad:g})")
+    p.add_argument("--noise-scale", type=float, default=1.0, metavar="S",
+                   help="with --policy builtin: the flow's starting noise, 0..1 (1 = as trained, "
+                        "0 = from the origin: one chunk per observation)")
     p.add_argument("--robot-config", default="fr3",
                    help="robot name (configs/robots/<name>.yaml) or path (default fr3)")
     p.add_argument("--loop-config", default="default",
@@ -55,7 +69,10 @@ def parser() -> argparse.ArgumentParser:
                         "(default: configs/supervisor/default.yaml)")
     p.add_argument("--assist", action="store_true",
                    help="confidence-triggered teleop handoff: when confidence falls below tau "
-                        "the leader takes over for at most K chunks (docs/teleop.md)")
+                        "the leader takes over for at most K chunks (docs/teleop.md); on by "
+                        "default for a task with a shipped assist profile (configs/assist/)")
+    p.add_argument("--no-assist", action="store_true",
+                   help="run a task's assist profile's policy alone (the unassisted baseline)")
     p.add_argument("--leader", default="sim", choices=("sim", "gello", "remote"),
                    help="with --assist: the simulated teleoperator (default) or a GELLO arm")
     p.add_argument("--leader-port", default=None, help="GELLO serial port (with --leader gello)")
@@ -90,3 +107,33 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="log warnings and details")
     add_arguments(p)
     return p
+
+
+def check(args: argparse.Namespace) -> str | None:
+    """The first inconsistency between flags, as a message naming them, or None. Runs after
+    the assist profile filled its defaults and before anything starts."""
+    sources = [args.trigger_script, args.expert_trigger, args.estimator]
+    rules: list[tuple[bool, str]] = [
+        (args.episodes < 1, "--episodes must be at least 1"),
+        (args.assist and sum(s is not None for s in sources) != 1,
+         "--assist needs exactly one confidence source: --estimator CKPT (VLAConf on the policy's "
+         "features), --trigger-script WINDOWS (scheduled low readings) or --expert-trigger RAD "
+         "(sim: disagreement with the scripted expert)"),
+        (args.estimator is not None and (not args.assist or args.policy not in ("builtin", "noisy")),
+         "--estimator needs --assist and a policy with features (--policy builtin or noisy)"),
+        (args.collect and (args.assist or args.record is None),
+         "--collect runs unassisted episodes for calibration: it needs --record DIR and no --assist"),
+        (args.expert_trigger is not None and not args.assist, "--expert-trigger needs --assist"),
+        (args.assist and args.leader == "gello" and (args.leader_port is None
+                                                     or args.gello_calibration is None),
+         "--leader gello needs --leader-port and --gello-calibration"),
+        ((args.policy == "builtin") != (args.checkpoint is not None),
+         "--policy builtin needs --checkpoint, and --checkpoint needs --policy builtin"),
+        (not (np.isfinite(args.expert_noise) and args.expert_noise >= 0.0),
+         f"--expert-noise must be finite and >= 0, got {args.expert_noise}"),
+        (not 0.0 <= args.noise_scale <= 1.0, f"--noise-scale must be in [0, 1], got {args.noise_scale}"),
+        ((args.robot == "fr3") != (args.robot_ip is not None),
+         "--robot fr3 needs --robot-ip, and --robot-ip needs --robot fr3"),
+        (args.no_assist and args.assist, "--no-assist and --assist contradict each other"),
+    ]
+    return next((message for bad, message in rules if bad), None)

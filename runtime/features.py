@@ -79,19 +79,21 @@ class TapDims:
 
 
 def tap_dims(policy: Any) -> TapDims | None:
-    """The pooled tap widths of a feature-tapping policy (the built-in VLA, also inside
-    wrappers that keep it as `.policy` or `.inner`: `JudgedPolicy`, `PreparingPolicy`), None
-    for a policy without a known backbone."""
+    """The pooled tap widths of a feature-tapping policy (the built-in VLA, or one declaring
+    `tap_widths` such as `NoisyExpert`, also inside wrappers that keep it as `.policy` or
+    `.inner`: `JudgedPolicy`, `PreparingPolicy`), None for a policy without features."""
     from vlaconf.policies.builtin_vla import BuiltinVLA
 
-    while not isinstance(policy, BuiltinVLA):
+    while True:
+        if isinstance(policy, BuiltinVLA):
+            return TapDims(visual=policy.cfg.d_model, language=policy.cfg.d_model)
+        widths = getattr(policy, "tap_widths", None)
+        if widths is not None:
+            return TapDims(visual=int(widths[0]), language=int(widths[1]))
         inner = getattr(policy, "policy", None) or getattr(policy, "inner", None)
         if inner is None:
-            break
+            return None
         policy = inner
-    if isinstance(policy, BuiltinVLA):
-        return TapDims(visual=policy.cfg.d_model, language=policy.cfg.d_model)
-    return None
 
 
 def policy_dims(checkpoint: str | Path) -> TapDims:
@@ -115,7 +117,8 @@ def load_estimator(path: str | Path, dims: TapDims | None, *, proprio_dim: int =
                          "(vlaconf-confidence calibrate --rollouts DIR --estimator CKPT)")
     cfg = est.cfg
     if dims is None:
-        raise ValueError("the policy emits no features for the estimator (use --policy builtin)")
+        raise ValueError("the policy emits no features for the estimator "
+                         "(use --policy builtin or --policy noisy)")
     for name, want, have in (("visual_dim", dims.visual, cfg.visual_dim),
                              ("language_dim", dims.language, cfg.language_dim),
                              ("proprio_dim", proprio_dim, cfg.proprio_dim)):

@@ -18,7 +18,8 @@ from vlaconf.drivers.mujoco_arm import MujocoArm
 from vlaconf.drivers.mujoco_camera import MujocoCamera
 from vlaconf.drivers.mujoco_gripper import MujocoGripper
 from vlaconf.policies.base import Policy
-from vlaconf.policies.experts import build_expert
+from vlaconf.policies.experts import build_expert, expert_tasks
+from vlaconf.policies.noisy_expert import ExpertNoise, NoisyExpert
 from vlaconf.runtime.assist import AssistHook
 from vlaconf.runtime.clock import Clock, LockstepClock, RealtimeClock
 from vlaconf.runtime.config import LoopConfig
@@ -33,7 +34,7 @@ from vlaconf.supervisor.safety import SafetyFilter, SafetyFilterHook
 from vlaconf.teleop.leader import Leader
 from vlaconf.teleop.sim_leader import SimLeader
 
-POLICIES = ("scripted", "builtin")
+POLICIES = ("scripted", "noisy", "builtin")
 
 
 class SimEnvironment:
@@ -142,14 +143,21 @@ def sim_leader(stack: SimStack, robot: RobotDescription) -> Leader:
 
 
 def build_policy(name: str, stack: SimStack, robot: RobotDescription,
-                 checkpoint: Path | None = None) -> Policy:
-    """`scripted`: the task's expert; `builtin`: the built-in VLA from `checkpoint`."""
+                 checkpoint: Path | None = None, noise_scale: float = 1.0,
+                 expert_noise: ExpertNoise | None = None) -> Policy:
+    """`scripted`: the task's expert; `noisy`: the expert with injected joint noise and a
+    key-point feature tap (`NoisyExpert`, `expert_noise`); `builtin`: the built-in VLA from
+    `checkpoint`, its flow started from `noise_scale` times the trained noise (BuiltinVLA)."""
     if name == "builtin":
         if checkpoint is None:
             raise ValueError("--policy builtin needs --checkpoint PATH (vlaconf-policy train)")
         from vlaconf.policies.builtin_vla import BuiltinVLA
 
-        return BuiltinVLA(checkpoint, flow_steps=10, threads=1)
+        return BuiltinVLA(checkpoint, flow_steps=10, threads=1, noise_scale=noise_scale)
     if name == "scripted":
         return build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame)
+    if name == "noisy":
+        return NoisyExpert(build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame),
+                           task=stack.world.task_config.name, tasks=expert_tasks(),
+                           noise=expert_noise)
     raise ValueError(f"unknown policy {name!r} (known: {', '.join(POLICIES)})")
