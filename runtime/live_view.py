@@ -8,10 +8,11 @@ safety filter's counts so far (given its `SafetyProbe`; else from `result.notes`
 end) and a short log of the finished episodes.
 
 Timing: `step()` runs on the control loop's thread and only stores numbers and a reference
-to the record (O(1), no rich call). `rich.live.Live` redraws from its own refresh thread
-(`refresh_per_second`, 4 Hz by default) by rendering this object (`__rich_console__`), which
-reads the stored numbers and the probes; nothing the loop waits for is locked. A view is
-built at most every refresh, so its cost is per frame, not per step (`bench/live_view.py`).
+to the record (O(1), no rich call, no lock). `rich.live.Live` redraws from its own refresh
+thread (`refresh_per_second`, 4 Hz by default) by rendering this object (`__rich_console__`),
+which reads the stored numbers and the probes (tau, the handoff history, the safety counts).
+Frames cost per refresh, not per step; `bench/live_view.py` measures both, and the loop's
+overhead with and without a drawing view.
 
 Not a terminal (CI, a pipe, a file, TERM=dumb): the view never starts and prints nothing, at
 any time; the CLI's one line per episode is the whole output there. `LiveView.enabled_for`
@@ -46,6 +47,7 @@ if TYPE_CHECKING:
     from vlaconf.runtime.telemetry import SupervisorProbe
 
 log = logging.getLogger(__name__)
+_TELEOP = State.TELEOP  # a module constant: no class attribute lookup per step
 SOURCE_STYLE = {"policy": "green", "teleop": "bold magenta", "transition": "bold blue", "hold": "yellow"}
 OUTCOME = {True: ("success", "green"), False: ("failure", "red"), None: ("unlabelled", "yellow")}
 
@@ -97,7 +99,7 @@ class LiveView:
         self.errors = 0  # sink calls that failed (caught; the loop went on)
         self.render_errors = 0  # frames that failed to build (the view shows a one-line notice)
         self.frames = 0  # frames built
-        self.log: deque[Text] = deque(maxlen=log_lines)
+        self.finished: deque[Text] = deque(maxlen=log_lines)  # outcome lines, newest last
         self._live: Live | None = None
         self._closed = False
         self._reset(None)
@@ -118,9 +120,7 @@ class LiveView:
         self.trace: list[float] = []  # this episode's confidence readings, in step order
         self.p: float | None = None  # this step's reading (None: this step had none)
         self.state: str | None = None
-        self.teleop_steps = self.starved = self.handoffs = 0
-        self._history_of: object = None  # the Handoff whose history `_seen` indexes
-        self._seen = 0
+        self.teleop_steps = self.starved = 0
 
     # --- StepSink -------------------------------------------------------------------------
 
@@ -128,8 +128,11 @@ class LiveView:
         try:
             self._reset(spec)
             if self.enabled and self._live is None and not self._closed:
+                # No stdout/stderr redirection: a stray print() on the loop thread then never waits
+                # for the console's lock while a frame is written (at worst it tears one frame).
+                # The CLI's own console.print lines go above the view.
                 self._live = Live(self, console=self.console, refresh_per_second=self.refresh_per_second,
-                                  transient=False)
+                                  transient=False, redirect_stdout=False, redirect_stderr=False)
                 self._live.start()
         except Exception as exc:  # no view is better than no run
             self._failed("start", exc)
@@ -139,31 +142,33 @@ class LiveView:
         """O(1): a few attribute writes; the refresh thread turns them into a frame."""
         try:
             self.record = record
-            self.starved += record.starved
+            if record.starved:
+                self.starved += 1
             conf = self.confidence
-            if conf is not None:
-                p = conf.reading_at(record.obs.step)
-                self.p = p
+            if conf is not None:  # per step: the tap keeps only the current step's reading
+                p = self.p = conf.reading_at(record.obs.step)
                 if p is not None and p == p:  # NaN never charts
                     self.trace.append(p)
             sup = self.supervisor
             if sup is not None:
-                h = sup.handoff
-                self.state = h.state.value
-                self.teleop_steps += h.state is State.TELEOP
-                hist = h.history
-                if h is not self._history_of:  # AssistHook makes a new Handoff each episode
-                    self._history_of, self._seen = h, 0
-                while self._seen < len(hist):  # changes only: amortised O(1)
-                    self.handoffs += hist[self._seen][2] is State.ENGAGING
-                    self._seen += 1
+                state = self.state = sup.handoff.state  # a StrEnum is its str (`.value` costs more)
+                if state is _TELEOP:
+                    self.teleop_steps += 1
         except Exception as exc:  # the view must never stop the robot's loop
             self._failed(f"step {record.step}", exc)
+
+    @property
+    def handoffs(self) -> int:
+        """Handoffs (entries into ENGAGING) this episode, from the supervisor's change history;
+        read when a frame is drawn, not per step (AssistHook makes a new Handoff each episode)."""
+        if self.supervisor is None:
+            return 0
+        return sum(1 for change in self.supervisor.handoff.history if change[2] is State.ENGAGING)
 
     def end_episode(self, result: EpisodeResult) -> None:
         try:
             self.result = result
-            self.log.append(outcome_line(result))
+            self.finished.append(outcome_line(result))
         except Exception as exc:
             self._failed("end", exc)
 
@@ -218,9 +223,9 @@ class LiveView:
         grid.add_row("safety", self._safety_text())
         title = Text("vlaconf-deploy " + (spec.task if spec is not None else ""), style="bold")
         parts: list[RenderableType] = [Panel(grid, title=title, title_align="left", border_style="cyan")]
-        if self.log:
+        if self.finished:
             parts.append(Text("finished episodes", style="dim"))
-            parts.extend(list(self.log))
+            parts.extend(list(self.finished))
         return Group(*parts)
 
     def _episode_text(self, spec: EpisodeSpec | None) -> Text:

@@ -8,6 +8,7 @@ import asyncio
 import io
 import logging
 import re
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -176,22 +177,26 @@ def test_a_new_handoff_each_episode_restarts_the_counts() -> None:
 
 def test_the_live_display_redraws_from_its_thread_and_leaves_the_last_frame() -> None:
     console, out = terminal()
+    stdout = sys.stdout
     sup = supervisor()
     conf = TappedConfidence(ScheduledConfidence.parse("4-20", p_low=0.1))
     view = LiveView(console, episodes=3, supervisor=sup, confidence=conf, refresh_per_second=20)
     view.start_episode(SPEC)
     try:
+        assert view._live is not None and sys.stdout is stdout  # started, and nothing redirected
         drive(view, sup, conf)
         deadline = time.monotonic() + 5.0
         while view.frames < 2 and time.monotonic() < deadline:
             time.sleep(0.02)
         assert view.frames >= 2, "the refresh thread drew no frame"
         view.end_episode(result(assist={"handoffs": 1, "teleop_steps": 4}))
+        console.print("episode   2 seed     9 success (the CLI's line)")
     finally:
         view.close()
     text = ANSI.sub("", out.getvalue())
     last = text[text.rindex("vlaconf-deploy cup_on_table"):]
     assert "ended: success" in last and "  2 seed 9 success steps 30" in last
+    assert "(the CLI's line)\n╭─ vlaconf-deploy" in text  # printed above the view, which then redraws
     assert view.errors == 0 and view.render_errors == 0
     assert view._live is None
     view.close()  # twice is fine
