@@ -28,7 +28,7 @@ from vlaconf.runtime.assist_profile import apply_defaults, describe
 from vlaconf.runtime.cli_args import check, parser
 from vlaconf.runtime.cli_telemetry import TelemetryStack, open_telemetry, validate
 from vlaconf.runtime.config import LoopConfig, load_loop_config
-from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepSink
+from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, LoopHook, StepSink
 from vlaconf.runtime.loop import ControlLoop
 from vlaconf.runtime.ros_env import RosUnavailableError
 from vlaconf.runtime.sim_stack import (
@@ -196,6 +196,16 @@ def _sinks(args: argparse.Namespace, robot: RobotDescription, task: BaseTaskConf
     return sinks
 
 
+def _live_view(args: argparse.Namespace, console: Console, hooks: list[LoopHook],
+               assist_hook: AssistHook | None, tapped: TappedConfidence | None) -> _Sink:
+    from vlaconf.runtime.live_view import LiveView
+    from vlaconf.supervisor.safety import SafetyFilterHook
+
+    safety = next((h.filter for h in hooks if isinstance(h, SafetyFilterHook)), None)
+    return LiveView(console, episodes=args.episodes, supervisor=assist_hook, confidence=tapped,
+                    safety=safety)
+
+
 def _judged(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDescription,
             policy: Policy) -> Policy:
     """With --expert-trigger, the policy run beside the scripted expert (sim only)."""
@@ -226,8 +236,8 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
         if assist is not None and isinstance(assist.source, EstimatorConfidence):
             policy = PreparingPolicy(policy, assist.source)  # Estimator.prepare off the loop
         tapped = None
-        if assist is not None and (args.ros or args.telemetry):
-            tapped = TappedConfidence(assist.source)  # telemetry reads each step's reading
+        if assist is not None and (args.ros or args.telemetry or args.view):
+            tapped = TappedConfidence(assist.source)  # telemetry and the view read each reading
             assist = AssistSpec(leader=assist.leader, source=tapped)
         hooks = build_hooks(robot, loop_cfg, args.supervisor_config, assist)
         assist_hook = next((h for h in hooks if isinstance(h, AssistHook)), None)
@@ -251,6 +261,8 @@ async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]
                 taps = LatestTap(dims)
                 hooks.insert(0, taps)  # passive; the safety filter stays last
         sinks = _sinks(args, robot, task, stack, loop_cfg, assist_hook, tapped, tel, taps)
+        if args.view:  # last: it only reads what the others left
+            sinks.append(_live_view(args, console, hooks, assist_hook, tapped))
     except BaseException:
         for part in (*sinks, *([tel] if tel else []), stack):
             part.close()
@@ -325,6 +337,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if bad is not None:
         print(f"error: {bad}", file=sys.stderr)
         return 2
+    if args.view is None:  # -v logs to stderr and would tear the frames; --collect prompts
+        from vlaconf.runtime.live_view import LiveView
+
+        args.view = LiveView.enabled_for(console) and not args.collect and not args.verbose
     if profile is not None:
         console.print(describe(profile, args))
     try:

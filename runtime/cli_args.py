@@ -104,6 +104,9 @@ def parser() -> argparse.ArgumentParser:
                    help="with --ros: bridge settings (configs/ros/<name>.yaml or a path)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE",
                    help="also write the per-episode results and the summary as JSON")
+    p.add_argument("--view", action=argparse.BooleanOptionalAction, default=None,
+                   help="live terminal view of each episode: state, confidence trace, handoffs "
+                        "(default: on when stdout is a terminal, off with --collect or -v)")
     p.add_argument("-v", "--verbose", action="store_true", help="log warnings and details")
     add_arguments(p)
     return p
@@ -135,5 +138,7 @@ def check(args: argparse.Namespace) -> str | None:
         ((args.robot == "fr3") != (args.robot_ip is not None),
          "--robot fr3 needs --robot-ip, and --robot-ip needs --robot fr3"),
         (args.no_assist and args.assist, "--no-assist and --assist contradict each other"),
+        (bool(args.view) and args.collect,
+         "--view with --collect: the labelling prompts would be drawn over"),
     ]
     return next((message for bad, message in rules if bad), None)
