@@ -25,7 +25,7 @@ from . import baselines, checkpoint, dataset, report
 from .calibrate import fit_platt
 from .config import Calibration, HeadConfig, TrainConfig
 from .episodes import Episode, dims, step_samples
-from .protocols import protocol_u, shortest_by_task
+from .protocols import shortest_by_task
 from .synth import SynthConfig, generate
 from .train import train
 
@@ -111,17 +111,23 @@ def _train(a: argparse.Namespace) -> int:
 
 
 def calibrate_checkpoint(ckpt: checkpoint.Checkpoint, rollouts: Sequence[Episode],
-                         aggregate: str) -> checkpoint.Checkpoint:
-    """Pre-execution map on u_1 and causal online map on the aggregate at t <= T_min."""
+                         aggregate: str, window: str = "t_min") -> checkpoint.Checkpoint:
+    """Pre-execution map on u_1, and the online map on the aggregate u_t of each episode's
+    steps: t <= T_min (`window="t_min"`, the causal protocol: every episode still running),
+    or every step the loop scores, all but the judged last (`"alive"`: p(success | still
+    running at t, prefix), what a deployed trigger acts on). Episodes weigh equally."""
+    if window not in ("t_min", "alive"):
+        raise ValueError(f"window must be 't_min' or 'alive', got {window!r}")
     method = baselines.CFNScore(ckpt, "vlaconf")
     scores = [method.scores(e) for e in rollouts]
     y = np.asarray([e.success for e in rollouts], dtype=np.float64)
     pre = fit_platt([s[0] for s in scores], y)
     t_min = shortest_by_task(rollouts)
-    u, _ = protocol_u(scores, rollouts, "causal", t_min)
-    if aggregate == "mean":
-        u = [np.cumsum(s[: t_min[e.task]]) / np.arange(1, t_min[e.task] + 1)
-             for s, e in zip(scores, rollouts, strict=True)]
+    ends = ([max(1, len(s) - 1) for s in scores] if window == "alive"
+            else [t_min[e.task] for e in rollouts])
+    running = (np.maximum.accumulate if aggregate == "max"
+               else (lambda a: np.cumsum(a) / np.arange(1, len(a) + 1)))
+    u = [running(np.asarray(s[:n], dtype=np.float64)) for s, n in zip(scores, ends, strict=True)]
     flat = np.concatenate(u)
     labels = np.concatenate([np.full(len(a), yi) for a, yi in zip(u, y, strict=True)])
     weights = np.concatenate([np.full(len(a), 1.0 / len(a)) for a in u])

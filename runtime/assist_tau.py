@@ -130,6 +130,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--calib-fraction", type=float, default=0.5,
                    help="share of each outcome class used to calibrate (default 0.5: small sets)")
     p.add_argument("--seed", type=int, default=0, help="split seed")
+    p.add_argument("--window", choices=("alive", "t_min"), default="alive",
+                   help="steps the online map is fit on: every scored step of each episode "
+                        "(alive, default: what the trigger acts on) or t <= T_min (the causal protocol)")
     p.add_argument("--base-config", default=None, help="supervisor YAML to start from")
     p.add_argument("--split-json", type=Path, default=None, help="write the split's seeds here")
     return p
@@ -143,7 +146,7 @@ def run(a: argparse.Namespace) -> dict[str, object]:
                          f"({int(y.sum())} of {len(y)} succeeded)")
     cal, test = stratified_split(y.tolist(), fraction=a.calib_fraction, seed=a.seed)
     calib = [rollouts[i] for i in cal]
-    ckpt = calibrate_checkpoint(ckpt_io.load(a.estimator), calib, "max")
+    ckpt = calibrate_checkpoint(ckpt_io.load(a.estimator), calib, "max", a.window)
     ckpt_io.save(ckpt, a.out_estimator)
     base = load_supervisor_config(a.base_config)
     minima = episode_minima(Estimator(ckpt), calib, base.trigger.min_step)

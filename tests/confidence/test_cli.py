@@ -71,3 +71,27 @@ def test_inspect_and_bad_input(workdir, tmp_path) -> None:
     r = _cli("evaluate", "--rollouts", "roll", "--estimator", "nope.safetensors", "--out", "r",
              cwd=workdir)
     assert r.returncode == 2 and re.search("nope.safetensors", r.stderr)
+
+
+def test_alive_window_fits_every_scored_step_and_t_min_the_causal_prefix(workdir) -> None:
+    import numpy as np
+
+    from vlaconf.confidence import baselines, dataset
+    from vlaconf.confidence.calibrate import fit_platt
+    from vlaconf.confidence.cli import calibrate_checkpoint
+    from vlaconf.confidence.protocols import shortest_by_task
+
+    ck = checkpoint.load(workdir / "est.safetensors")
+    roll = dataset.read(workdir / "roll")
+    scores = [baselines.CFNScore(ck, "v").scores(e) for e in roll]
+    y = np.asarray([e.success for e in roll], dtype=np.float64)
+    t_min = shortest_by_task(roll)
+    for window, ends in (("alive", [len(s) - 1 for s in scores]), ("t_min", [t_min[e.task] for e in roll])):
+        u = [np.maximum.accumulate(s[:n]) for s, n in zip(scores, ends, strict=True)]
+        labels = np.concatenate([np.full(len(a), v) for a, v in zip(u, y, strict=True)])
+        want = fit_platt(np.concatenate(u), labels, np.concatenate([np.full(len(a), 1 / len(a)) for a in u]))
+        got = calibrate_checkpoint(ck, roll, "max", window).calibration.online
+        assert got is not None
+        assert (got.a, got.b) == pytest.approx((want.a, want.b), rel=1e-6, abs=1e-9)
+    with pytest.raises(ValueError, match="window"):
+        calibrate_checkpoint(ck, roll, "max", "all")
