@@ -8,9 +8,12 @@ from pathlib import Path
 import pytest
 
 from vlaconf.configs.loader import ConfigError
+from vlaconf.policies.experts import expert_tasks
 from vlaconf.runtime import assist_profile
-from vlaconf.runtime.assist_profile import apply_defaults, describe
+from vlaconf.runtime.assist_profile import apply_defaults, describe, shipped_profile
 from vlaconf.runtime.cli_args import check, parser
+from vlaconf.runtime.features import TapDims, load_estimator
+from vlaconf.sim.key_points import SIZE
 
 
 def args_of(*argv: str):
@@ -81,3 +84,11 @@ def test_contradicting_flags_are_named() -> None:
     args = args_of("--policy", "noisy", "--expert-noise", "-1")
     apply_defaults(args)
     assert "--expert-noise" in (check(args) or "")
+
+
+@pytest.mark.parametrize("task", ["fold_towel"])
+def test_the_shipped_profile_fits_the_noisy_expert(task: str) -> None:
+    prof = shipped_profile(task)
+    assert prof is not None and prof.policy == "noisy"
+    est = load_estimator(prof.estimator, TapDims(visual=SIZE, language=len(expert_tasks())))
+    assert est.checkpoint.calibration.online is not None
