@@ -4,7 +4,6 @@ failures counted, never raised into the loop; one real assisted lockstep episode
 
 from __future__ import annotations
 
-import asyncio
 import io
 import logging
 import re
@@ -292,37 +291,22 @@ def test_bad_settings_are_refused(kwargs: dict[str, float], match: str) -> None:
 def test_assisted_lockstep_episode_under_the_live_view() -> None:
     """The real loop, sim, AssistHook, simulated operator and safety filter, drawn live: the view's
     per-step counts agree with the hook's own episode report."""
-    from vlaconf.policies.experts import build_expert
-    from vlaconf.runtime.assist import AssistHook
-    from vlaconf.runtime.config import LoopConfig
-    from vlaconf.runtime.loop import ControlLoop
-    from vlaconf.runtime.sim_stack import build_policy, build_sim_stack
-    from vlaconf.sim.task_config import load_task
-    from vlaconf.supervisor.safety import SafetyFilterHook
-    from vlaconf.teleop.sim_leader import SimLeader, SimLeaderConfig
+    from tests.runtime.assisted_episode import run_assisted_episode
 
-    robot, task, loop_cfg = load_robot("fr3"), load_task("cup_on_table"), LoopConfig()
-    stack = build_sim_stack(robot, task, loop_cfg, realtime=False)
-    cfg = load_supervisor_config()
-    leader = SimLeader(build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame),
-                       SimLeaderConfig(reaction_delay_s=0.5))
-    safety = SafetyFilter(robot, cfg.safety, period_s=loop_cfg.period)
-    conf = TappedConfidence(ScheduledConfidence.parse("40-45"))
-    assist = AssistHook(cfg, robot.limits, leader, conf, period_s=loop_cfg.period, safety=safety)
     console, out = terminal()
-    view = LiveView(console, episodes=1, supervisor=assist, confidence=conf, safety=safety,
-                    refresh_per_second=10)
-    loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
-                       policy=build_policy("scripted", stack, robot), clock=stack.clock, env=stack.env,
-                       config=loop_cfg, hooks=[assist, SafetyFilterHook(safety)], sinks=[view])
-    spec = EpisodeSpec(index=0, seed=0, task=task.name, instruction=task.instruction_for(0),
-                       start_pose=robot.home, time_limit_s=task.time_limit_s)
+    views: list[LiveView] = []
+
+    def sinks(parts):  # the view sees the hook, the tapped confidence and the filter
+        views.append(LiveView(console, episodes=1, supervisor=parts.assist, confidence=parts.confidence,
+                              safety=parts.safety, refresh_per_second=10))
+        return views
+
     try:
-        res = asyncio.run(loop.run_episode(spec))
+        res = run_assisted_episode(sinks)
     finally:
-        loop.close()
-        stack.close()
-        view.close()
+        for v in views:
+            v.close()
+    view = views[0]
     notes = res.notes["assist"]
     assert isinstance(notes, dict) and res.success is True
     assert view.handoffs == notes["handoffs"] == 1 and view.teleop_steps == notes["teleop_steps"] > 0

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import json
 import struct
 import time
@@ -290,39 +289,17 @@ def test_confidence_message_refuses_out_of_range_p() -> None:
 @pytest.mark.slow
 def test_assisted_sim_episode_is_published(net: tuple[Sessions, str]) -> None:
     """The real loop, sim, AssistHook, simulated operator and safety filter, with the sink."""
-    from vlaconf.drivers.description import load_robot
-    from vlaconf.policies.experts import build_expert
-    from vlaconf.runtime.assist import AssistHook
-    from vlaconf.runtime.config import LoopConfig
-    from vlaconf.runtime.loop import ControlLoop
-    from vlaconf.runtime.sim_stack import build_policy, build_sim_stack
-    from vlaconf.sim.task_config import load_task
-    from vlaconf.supervisor.safety import SafetyFilter, SafetyFilterHook
-    from vlaconf.teleop.sim_leader import SimLeader, SimLeaderConfig
+    from tests.runtime.assisted_episode import run_assisted_episode
+    from vlaconf.runtime.telemetry import TelemetrySink
 
     pool, endpoint = net
     tel = robot_side(pool, endpoint)
     st = station(pool, endpoint)
     wait_for(lambda: tel.watched("episode"), what="the station's subscriptions to reach the robot")
-    robot, task, loop_cfg = load_robot("fr3"), load_task("cup_on_table"), LoopConfig()
-    stack = build_sim_stack(robot, task, loop_cfg, realtime=False)
-    cfg = load_supervisor_config()
-    leader = SimLeader(build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame),
-                       SimLeaderConfig(reaction_delay_s=0.5))
-    safety = SafetyFilter(robot, cfg.safety, period_s=loop_cfg.period)
-    conf = TappedConfidence(ScheduledConfidence.parse("40-45"))
-    assist = AssistHook(cfg, robot.limits, leader, conf, period_s=loop_cfg.period, safety=safety)
-    sink = TelemetrySink(tel, supervisor=assist, confidence=conf)
-    loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
-                       policy=build_policy("scripted", stack, robot), clock=stack.clock, env=stack.env,
-                       config=loop_cfg, hooks=[assist, SafetyFilterHook(safety)], sinks=[sink])
-    spec = EpisodeSpec(index=0, seed=0, task=task.name, instruction=task.instruction_for(0),
-                       start_pose=robot.home, time_limit_s=task.time_limit_s)
-    try:
-        result = asyncio.run(loop.run_episode(spec))
-    finally:
-        loop.close()
-        stack.close()
+    sinks: list[TelemetrySink] = []
+    result = run_assisted_episode(lambda parts: sinks.append(
+        TelemetrySink(tel, supervisor=parts.assist, confidence=parts.confidence)) or sinks)
+    sink = sinks[0]
     tel.flush()
     wait_for(lambda: (v := st.view("fr3")) is not None and v.episode is not None and v.episode.kind == "end"
              and v.state is not None and v.state.step == result.steps and len(v.confidence) == 6,
