@@ -2,7 +2,7 @@
 
     python bench/assist.py --policy VLA_CKPT|noisy [--estimator EST_CKPT] [--supervisor-config SUP.yaml]
         [--tau T] (--seeds 0-9 | --split-json SPLIT.json) [--task cup_on_table]
-        [--record DIR] [--plot help_rate.png] [--handoffs 1] [--noise-scale 1] [--expert-noise RAD]
+        [--record DIR] [--plot help_rate.png] [--handoffs 1] [--noise-scale 0] [--expert-noise RAD]
 
 `--policy` is a built-in VLA checkpoint, or `noisy`: the task's scripted expert with injected
 joint noise and its key-point feature tap (policies/noisy_expert.py, `--expert-noise`).
@@ -221,8 +221,8 @@ def main() -> None:
     p.add_argument("--seeds", default=None, help="e.g. 0-9 or 3,5,8")
     p.add_argument("--split-json", type=Path, default=None, help="assist_tau's split: its test seeds")
     p.add_argument("--task", default="cup_on_table")
-    p.add_argument("--noise-scale", type=float, default=1.0,
-                   help="the VLA flow's starting noise (0 = from the origin)")
+    p.add_argument("--noise-scale", type=float, default=0.0,
+                   help="the VLA flow's starting noise (default 0, from the origin; 1 = as trained)")
     p.add_argument("--handoffs", type=int, default=1, help="handoffs per episode (paper: 1)")
     p.add_argument("--record", type=Path, default=None, help="record to DIR/unassisted, DIR/assisted")
     p.add_argument("--plot", type=Path, default=None, help="help rate over tau PNG")

@@ -8,10 +8,10 @@
 # ROLLOUT_SEEDS (default 100-129) must not overlap the demos' seeds; HELP_RATE (default 0.2)
 # is the target fraction of episodes helped (use assist_tau --false-alarm A instead for a
 # conformal bound). Set PY (default .venv/bin/python), TASK (default cup_on_table) and NOISE
-# (the VLA flow's starting noise scale, default 1).
+# (the VLA flow's starting noise scale, default 0).
 set -euo pipefail
 VLA=$1 DEMOS=$2 W=$3 SEEDS=${4:-100-129} RATE=${5:-0.2}
-PY=${PY:-.venv/bin/python} TASK=${TASK:-cup_on_table} NOISE=${NOISE:-1}
+PY=${PY:-.venv/bin/python} TASK=${TASK:-cup_on_table} NOISE=${NOISE:-0}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 mkdir -p "$W"
 set -x

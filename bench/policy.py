@@ -2,7 +2,7 @@
 
     python bench/policy.py [--checkpoint CKPT] [--episodes 50] [--seed 0] [--tasks T ...]
                            [--flow-steps 10] [--iters 200] [--no-episodes] [--workers 1]
-                           [--noise-scale 1] [--execute-steps 8]
+                           [--noise-scale 0] [--execute-steps 8]
 
 Prints `policy_infer_p50_ms=`, `policy_infer_p99_ms=` (one `infer` call: 1280x720 frame
 resize, trunk once, `--flow-steps` Euler steps, de-normalisation; batch 1, one torch
@@ -73,7 +73,7 @@ class RunOptions:
     """How the episodes run the policy (picklable: it travels to the worker processes)."""
 
     flow_steps: int = 10
-    noise_scale: float = 1.0  # the flow's starting noise; 1 = as trained
+    noise_scale: float = 0.0  # the flow's starting noise; 0 = from the origin, 1 = as trained
     execute_steps: int | None = None  # chunk rows per inference; None = the loop config's
 
 
@@ -144,8 +144,8 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=200)
     p.add_argument("--no-episodes", action="store_true")
     p.add_argument("--workers", type=int, default=1, help="processes for the episodes")
-    p.add_argument("--noise-scale", type=float, default=1.0,
-                   help="the flow's starting noise (0 = from the origin)")
+    p.add_argument("--noise-scale", type=float, default=0.0,
+                   help="the flow's starting noise (default 0, from the origin; 1 = as trained)")
     p.add_argument("--execute-steps", type=int, default=None,
                    help="chunk rows executed per inference (default: the loop config's)")
     args = p.parse_args()

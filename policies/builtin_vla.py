@@ -32,11 +32,12 @@ class BuiltinVLA:
     threads: torch intra-op threads to set (None = leave torch's setting);
     gripper_threshold: closure above it is sent as 1 (closed), else 0 (None = as sampled);
     noise_scale: the flow's starting noise (1 = as trained; 0 = from the origin, the same
-    chunk for the same observation: 4/20 on the cup against 0/20 at 1, docs/policy.md)."""
+    chunk for the same observation). 0 by default: on the cup it gave 4/20 against 0/20 at 1
+    (DAgger round 2) and 6/20 against 2/20 at 0.5 (round 4), docs/policy.md."""
 
     def __init__(self, checkpoint: str | Path | VLACheckpoint, *, flow_steps: int = 10,
                  threads: int | None = None, gripper_threshold: float | None = 0.5,
-                 noise_scale: float = 1.0):
+                 noise_scale: float = 0.0):
         if gripper_threshold is not None and not 0.0 < gripper_threshold < 1.0:
             raise ValueError(f"gripper_threshold must be in (0, 1) or None, got {gripper_threshold}")
         if not 0.0 <= noise_scale <= 1.0:

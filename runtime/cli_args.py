@@ -57,9 +57,9 @@ def parser() -> argparse.ArgumentParser:
                    help="with --policy noisy: each joint's offset std [rad] (an Ornstein-Uhlenbeck "
                         f"path, {ExpertNoise().tau_s:g} s correlation; policies/noisy_expert.py; "
                         f"default: the profile's, else {ExpertNoise().std_rad:g})")
-    p.add_argument("--noise-scale", type=float, default=1.0, metavar="S",
-                   help="with --policy builtin: the flow's starting noise, 0..1 (1 = as trained, "
-                        "0 = from the origin: one chunk per observation)")
+    p.add_argument("--noise-scale", type=float, default=0.0, metavar="S",
+                   help="with --policy builtin: the flow's starting noise, 0..1 (default 0, from the "
+                        "origin: one chunk per observation, the better on the cup; 1 = as trained)")
     p.add_argument("--robot-config", default="fr3",
                    help="robot name (configs/robots/<name>.yaml) or path (default fr3)")
     p.add_argument("--loop-config", default="default",

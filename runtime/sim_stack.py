@@ -143,7 +143,7 @@ def sim_leader(stack: SimStack, robot: RobotDescription) -> Leader:
 
 
 def build_policy(name: str, stack: SimStack, robot: RobotDescription,
-                 checkpoint: Path | None = None, noise_scale: float = 1.0,
+                 checkpoint: Path | None = None, noise_scale: float = 0.0,
                  expert_noise: ExpertNoise | None = None) -> Policy:
     """`scripted`: the task's expert; `noisy`: the expert with injected joint noise and a
     key-point feature tap (`NoisyExpert`, `expert_noise`); `builtin`: the built-in VLA from

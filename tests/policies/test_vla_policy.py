@@ -100,7 +100,7 @@ def test_tap_comes_from_the_one_trunk_pass() -> None:
 
 
 def test_same_seed_same_chunk_other_seed_other_chunk() -> None:
-    policy = BuiltinVLA(tiny_checkpoint(), flow_steps=3)
+    policy = BuiltinVLA(tiny_checkpoint(), flow_steps=3, noise_scale=1.0)  # sampled, as trained
     obs = observation()
     policy.reset(instruction=INSTRUCTION, seed=7)
     a = [policy.infer(obs).actions for _ in range(2)]
@@ -168,7 +168,8 @@ def test_zero_noise_gives_one_chunk_per_observation() -> None:
     a.reset(instruction=INSTRUCTION, seed=1)
     b.reset(instruction=INSTRUCTION, seed=2)
     np.testing.assert_array_equal(a.infer(observation()).actions, b.infer(observation()).actions)
-    noisy = BuiltinVLA(ck, flow_steps=4, gripper_threshold=None)
+    assert BuiltinVLA(ck).noise_scale == 0.0  # the default (docs/policy.md)
+    noisy = BuiltinVLA(ck, flow_steps=4, gripper_threshold=None, noise_scale=1.0)
     noisy.reset(instruction=INSTRUCTION, seed=1)
     plain = BuiltinVLA(ck, flow_steps=4, gripper_threshold=None, noise_scale=0.0)
     plain.reset(instruction=INSTRUCTION, seed=1)
