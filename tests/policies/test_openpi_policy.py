@@ -51,7 +51,8 @@ def _client(port: int, **kw: Any) -> OpenPIPolicy:
 @contextmanager
 def builtin_server(port: int = 0) -> Iterator[ServerThread]:
     ck = tiny_checkpoint()
-    srv = PolicyServer(lambda: BuiltinVLA(ck, flow_steps=3),
+    # Sampled flow noise (scale 1), so the episode seed sent by reset() shapes the chunks.
+    srv = PolicyServer(lambda: BuiltinVLA(ck, flow_steps=3, noise_scale=1.0),
                        ServeConfig(port=port, image_mode="area", image_size=(320, 180)))
     with ServerThread(srv) as th:
         yield th
@@ -98,7 +99,7 @@ def _chunk(value: float, rows: int = 16) -> dict[str, Any]:
 def test_chunks_and_features_match_the_local_policy() -> None:
     with builtin_server() as th:
         remote = _client(th.port)
-        local = BuiltinVLA(tiny_checkpoint(), flow_steps=3)
+        local = BuiltinVLA(tiny_checkpoint(), flow_steps=3, noise_scale=1.0)
         assert remote.metadata.chunk == 16 and remote.metadata.name == "openpi:builtin-vla"
         for p in (remote, local):
             p.reset(instruction=INSTRUCTION, seed=5)
