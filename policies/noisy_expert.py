@@ -40,9 +40,10 @@ _SALT = 0x6E6F6973  # keeps the noise stream apart from other users of the episo
 class ExpertNoise:
     """The injected noise; std_rad = 0 gives the expert's own chunks (with its features)."""
 
-    # [rad] stationary std of each joint's offset: 0.005 rad is 3-4 mm at the FR3's hand,
-    # the size of the towel pinch's tolerance (FACTS.md: +-5 mm), so some grasps fail.
-    std_rad: float = 0.005
+    # [rad] stationary std of each joint's offset: 0.004 rad is a few mm at the FR3's hand,
+    # inside the towel pinch's +-5 mm (FACTS.md) most of the time, so some grasps fail: 64 of
+    # 80 towel episodes succeeded at 0.004, 2 of 8 at 0.006 (docs/assist.md).
+    std_rad: float = 0.004
     # [s] correlation time: one second drifts across a grasp instead of averaging out in it.
     tau_s: float = 1.0
 

@@ -37,7 +37,6 @@ class AssistProfile(StrictModel):
 
 @dataclass(frozen=True, kw_only=True)
 class ResolvedProfile:
-    task: str
     path: Path  # the profile YAML
     policy: str
     expert_noise_rad: float
@@ -61,7 +60,7 @@ def shipped_profile(task: str) -> ResolvedProfile | None:
         if not f.is_file():
             raise ConfigError(path, key, f"{f} does not exist")
         files[key] = f
-    return ResolvedProfile(task=task, path=path, policy=prof.policy,
+    return ResolvedProfile(path=path, policy=prof.policy,
                            expert_noise_rad=prof.expert_noise_rad, **files)
 
 

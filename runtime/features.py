@@ -96,12 +96,6 @@ def tap_dims(policy: Any) -> TapDims | None:
         policy = inner
 
 
-def policy_dims(checkpoint: str | Path) -> TapDims:
-    """The pooled tap widths of the built-in VLA checkpoint at `checkpoint`."""
-    d = load(checkpoint).model.cfg.d_model
-    return TapDims(visual=d, language=d)
-
-
 def load_estimator(path: str | Path, dims: TapDims | None, *, proprio_dim: int = 8) -> Estimator:
     """The VLAConf estimator at `path`, checked against the policy's tap before anything moves:
     a calibrated online map (an uncalibrated estimator never triggers) and the feature widths.

@@ -84,6 +84,15 @@ def test_contradicting_flags_are_named() -> None:
     args = args_of("--policy", "noisy", "--expert-noise", "-1")
     apply_defaults(args)
     assert "--expert-noise" in (check(args) or "")
+    args = args_of("--policy", "builtin", "--checkpoint", "x.safetensors", "--noise-scale", "1.5")
+    apply_defaults(args)
+    assert "--noise-scale" in (check(args) or "")
+    args = args_of("--collect", "--record", "runs", "--view")
+    apply_defaults(args)
+    assert "--view with --collect" in (check(args) or "")
+    args = args_of("--collect", "--record", "runs", "--no-view")
+    apply_defaults(args)
+    assert check(args) is None
 
 
 @pytest.mark.parametrize("task", ["fold_towel"])

@@ -30,7 +30,6 @@ from vlaconf.runtime.features import (
     extract,
     load_estimator,
     main,
-    policy_dims,
     tap_dims,
 )
 from vlaconf.tests.policies.test_vla_policy import INSTRUCTION, tiny_checkpoint
@@ -188,7 +187,7 @@ def tiny_estimator(path: Path, *, online: PlattParams | None) -> Path:
 
 
 def test_estimator_is_checked_against_the_policy(tmp_path: Path, vla: Path) -> None:
-    dims = policy_dims(vla)
+    dims = tap_dims(BuiltinVLA(vla))
     assert dims == TapDims(visual=32, language=32)
     good = tiny_estimator(tmp_path / "e.safetensors", online=PlattParams(a=1.0, b=0.0))
     assert load_estimator(good, dims).cfg.visual_dim == 32
