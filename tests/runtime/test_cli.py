@@ -148,3 +148,19 @@ def test_builtin_policy_needs_its_checkpoint(tmp_path: Path, capsys: pytest.Capt
     missing = tmp_path / "none.safetensors"
     assert main(["--task", "cup_on_table", "--policy", "builtin", "--checkpoint", str(missing)]) == 2
     assert f"checkpoint error: {missing}: field '<file>': does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_main_job_is_assisted_by_default_and_rescues_seed_1(tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """The README's plain `vlaconf-deploy --task fold_towel`, seed 1 only (lockstep, so the
+    same run every time): the profile's noisy expert fails it alone and succeeds assisted."""
+    alone, helped = tmp_path / "alone.json", tmp_path / "helped.json"
+    assert main(["--task", "fold_towel", "--episodes", "1", "--seed", "1", "--no-assist",
+                 "--json", str(alone)]) == 0
+    assert main(["--task", "fold_towel", "--episodes", "1", "--seed", "1", "--json", str(helped)]) == 0
+    out = capsys.readouterr().out
+    assert "main job (fold_towel.yaml)" in out and "simulated teleoperator" in out
+    assert json.loads(alone.read_text())["episodes"][0]["success"] is False
+    assert json.loads(helped.read_text())["episodes"][0]["success"] is True
+    assert "handoffs 2 teleop steps 64" in out  # two takeovers of K = 4 chunks
