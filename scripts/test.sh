@@ -15,7 +15,7 @@ PY="${PYTHON:-python3.11}"
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 .venv/bin/ruff check .
 .venv/bin/mypy -p vlaconf.runtime -p vlaconf.drivers -p vlaconf.supervisor -p vlaconf.confidence \
-  -p vlaconf.sim -p vlaconf.policies -p vlaconf.teleop
+  -p vlaconf.sim -p vlaconf.policies -p vlaconf.teleop -p vlaconf.experiment
 # Two processes: the HIL tests (franky-sim servers, libfranka clients, zenoh) run apart
 # from the in-process MuJoCo/EGL tests, so native state of one cannot reach the other.
 .venv/bin/python -m pytest -q -m "not hil" "$@"
