@@ -56,4 +56,4 @@ def test_random_trigger_is_episode_level_nested_and_arrives_before_the_horizon()
     large = set(np.flatnonzero(T.retrospective(r, eps, 0.3) != T.NO_HELP))
     assert small < large and len(large) == 12
     first = [int(np.flatnonzero(np.isfinite(x))[0]) for x in r.running]
-    assert 1 <= min(first) and max(first) < 20
+    assert min(first) >= 1 and max(first) < 20
