@@ -39,7 +39,7 @@ import asyncio
 import json
 import logging
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,9 +48,10 @@ import torch
 
 from vlaconf.confidence.episodes import Episode
 from vlaconf.confidence.estimator import Estimator
+from vlaconf.experiment.rollouts import StepTrace
 from vlaconf.policies.noisy_expert import ExpertNoise
 from vlaconf.runtime.assist_tau import online_p
-from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
+from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec
 from vlaconf.runtime.features import LatestTap, load_estimator, tap_dims
 
 HELPED = ("alert", "engaging", "teleop")
@@ -68,32 +69,16 @@ class Outcome:
     first_alert: int | None = None
 
 
-@dataclass
-class Trace:
+class Trace(StepTrace):
     """A step sink keeping each step's proprio and pooled features (for the passive p_t)."""
 
-    taps: LatestTap
-    rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
-    episodes: list[Episode | None] = field(default_factory=list)  # None: no step was recorded
-
-    def start_episode(self, spec: EpisodeSpec) -> None:
-        self.rows = []
-
-    def step(self, record: StepRecord) -> None:
-        r = self.taps.row()
-        self.rows.append((record.obs.state, r["features.visual"], r["features.language"]))
+    def __init__(self, taps: LatestTap) -> None:
+        super().__init__(taps)
+        self.episodes: list[Episode | None] = []  # None: no step was recorded
 
     def end_episode(self, result: EpisodeResult) -> None:
-        if not self.rows:
-            self.episodes.append(None)
-            return
-        p, v, la = (np.stack(x).astype(np.float32) for x in zip(*self.rows, strict=True))
-        self.episodes.append(Episode(uid=f"seed{result.spec.seed}", task=result.spec.task,
-                                     success=bool(result.success), first_success_step=None,
-                                     visual=v, language=la, proprio=p))
-
-    def close(self) -> None:
-        return None
+        self.episodes.append(self.episode(f"seed{result.spec.seed}", result.spec.task,
+                                          bool(result.success)))
 
 
 def parse_seeds(text: str) -> list[int]:

@@ -52,8 +52,8 @@ def risks(label: str, name: str | None, vlaconf: Any, demos: Sequence[Episode],
         return T.random_risks(test, horizon), T.random_risks(cal, horizon)
     method = vlaconf if name is None else baselines.make([name])[0]
     method.fit(baselines.FitData(demos=demos, calibration=cal, seed=0))
-    return (T.risks_from_scores(label, [method.scores(e) for e in test]),
-            T.risks_from_scores(label, [method.scores(e) for e in cal]))
+    return (T.risks_from_scores([method.scores(e) for e in test]),
+            T.risks_from_scores([method.scores(e) for e in cal]))
 
 
 def run(study: Study, rollouts: dict[str, list[Episode]], demos: Sequence[Episode],
@@ -78,7 +78,9 @@ def run(study: Study, rollouts: dict[str, list[Episode]], demos: Sequence[Episod
 
     def lookup(task: str, seed: int, step: int) -> bool:
         r = log.get(task, STANDARD_SUITE, "assisted", seed, step)
-        assert r is not None, (task, seed, step)
+        if r is None or r.alert_step != step:  # the replay premise (rollouts.py) broke
+            raise RuntimeError(f"{task} seed {seed}: help planned at step {step}, the assisted "
+                               f"run alerted at {None if r is None else r.alert_step}")
         return r.success
 
     idx = test.resamples(cfg.bootstrap)
@@ -97,13 +99,15 @@ def run(study: Study, rollouts: dict[str, list[Episode]], demos: Sequence[Episod
             mine = [p for p in points if p.method == label and p.protocol == proto]
             paucs[f"{label}|{proto}"] = A.pauc(mine, no_help.success_rate, always_pt.success_rate,
                                                cfg.max_help)
-    handoffs = [r for r in log.runs.values() if r.help_step is not None]
+    runs = [r for r in log.runs.values() if r.help_step is not None]
     result = {"test_episodes": len(test_eps), "per_task": {t: test.tasks.count(t) for t in set(test.tasks)},
               "calibration_episodes": len(cal), "references": [asdict(p) for p in
                                                                (no_help, always_pt, expert_pt)],
               "points": [asdict(p) for p in points], "pauc": paucs,
-              "assisted_runs": len(handoffs),
-              "max_teleop_steps": max((r.teleop_steps for r in handoffs), default=0),
-              "max_handoffs": max((r.handoffs for r in handoffs), default=0)}
+              "assisted_runs": len(runs),
+              # the episode ended within the operator's reaction time: asked, never taken over
+              "requests_without_takeover": sum(r.handoffs == 0 for r in runs),
+              "max_teleop_steps": max((r.teleop_steps for r in runs), default=0),
+              "max_handoffs": max((r.handoffs for r in runs), default=0)}
     save_json(study.out / "assist" / "results.json", result)
     return result

@@ -103,6 +103,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {a.workers}")
         if a.fresh and a.out.exists():
+            if not (a.out / "config.json").is_file():
+                raise ValueError(f"--fresh: {a.out} is not an experiment output (no config.json); "
+                                 "refusing to delete it")
             shutil.rmtree(a.out)
         save_or_check(cfg, a.out)
     except (ValueError, ConfigError) as exc:  # pydantic's ValidationError is a ValueError

@@ -14,6 +14,7 @@ from typing import Annotated, Any
 
 from pydantic import Field, model_validator
 
+from vlaconf.confidence.baselines import BASELINES
 from vlaconf.configs.loader import StrictModel
 from vlaconf.sim.tasks import STANDARD_SUITE, suite_names
 
@@ -42,8 +43,7 @@ class ExperimentConfig(StrictModel):
     suite_rollouts: Annotated[int, Field(ge=0)] = 40
     calib_fraction: Fraction = 0.1  # the paper's outcome-stratified 10 % calibration split
     split_seeds: Annotated[int, Field(ge=1)] = 5
-    baselines: tuple[str, ...] = ("success-prior", "task-prior", "logreg", "mahalanobis",
-                                  "deep-svdd", "pca-kmeans", "energy", "random", "time")
+    baselines: tuple[str, ...] = tuple(BASELINES)  # every baseline of the estimator
     estimator_steps: Annotated[int, Field(ge=10)] = 3000  # CFN head steps (confidence TrainConfig)
     budgets: tuple[Fraction, ...] = (0.1, 0.2, 0.3)
     assist_episodes: Annotated[int, Field(ge=2)] = 60
@@ -58,6 +58,9 @@ class ExperimentConfig(StrictModel):
         missing = [t for t in self.tasks if t not in self.noise_rad]
         if missing:
             raise ValueError(f"noise_rad: no noise for {missing}")
+        bad_baselines = [b for b in self.baselines if b not in BASELINES]
+        if bad_baselines:
+            raise ValueError(f"baselines: unknown {bad_baselines} (known: {', '.join(BASELINES)})")
         if self.policy != "noisy":
             raise ValueError(f"policy: {self.policy!r} is not supported; only 'noisy' "
                              "(the built-in VLA needs a shipped checkpoint, see docs/results.md)")

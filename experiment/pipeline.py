@@ -16,6 +16,7 @@ is done once its shard (passive) or its log lines (assisted) are on disk.
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -131,7 +132,13 @@ class Study:
         if not path.is_file():
             res = report.run(rollouts, methods, demos=demos, seeds=self.cfg.split_seeds,
                              fraction=self.cfg.calib_fraction, progress=self.progress)
-            report.write(res, where, notes=[f"{task}, suite {suite}"])
+            tmp = where.with_name(f".{suite}.tmp")  # whole table or none: renamed when written
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            report.write(res, tmp, notes=[f"{task}, suite {suite}"])
+            if where.exists():
+                shutil.rmtree(where)
+            tmp.rename(where)
         loaded: dict[str, Any] = json.loads(path.read_text())
         return loaded
 

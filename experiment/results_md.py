@@ -96,7 +96,9 @@ def write_results(out: Path, cfg: ExperimentConfig, *, tables: dict[str, Any],
         f"{assist['calibration_episodes']} calibration episodes. A trigger requests one handoff; "
         "the simulated teleoperator claims after 0.5 s and drives at most 4 chunks of 8 steps "
         f"({assist['assisted_runs']} distinct assisted rollouts; at most "
-        f"{assist['max_teleop_steps']} teleop steps and {assist['max_handoffs']} handoff in any). "
+        f"{assist['max_teleop_steps']} teleop steps and {assist['max_handoffs']} handoff in any; "
+        f"in {assist['requests_without_takeover']} the episode ended before the operator took "
+        "over, which still counts as help requested). "
         f"CIs: {cfg.bootstrap} task-stratified bootstrap resamples. pAUC over actual help rate "
         f"0..{cfg.max_help:.0%}, interpolated to Always Help past the highest point.",
         "",

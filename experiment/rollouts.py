@@ -27,7 +27,7 @@ import asyncio
 import logging
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -36,7 +36,6 @@ import numpy as np
 from vlaconf.confidence.episodes import Episode
 
 Mode = Literal["passive", "assisted", "expert"]
-HELPED = ("alert", "engaging", "teleop")
 NEVER = 10**9  # a help step past any episode: the assisted run is the passive one
 
 
@@ -66,11 +65,10 @@ class Run:
     alert_step: int | None = None
     handoffs: int = 0
     teleop_steps: int = 0
-    help_steps: int = 0
     episode: Episode | None = field(default=None, repr=False)
 
 
-class _Trace:
+class StepTrace:
     """Step sink: each step's proprio and pooled features, as the online estimator sees them."""
 
     def __init__(self, taps: Any) -> None:
@@ -104,12 +102,12 @@ def uid(task: str, suite: str, seed: int) -> str:
     return f"{task}/{suite}/{seed}"
 
 
-def _supervisor(help_step_given: bool) -> Any:
+def _supervisor() -> Any:
     from vlaconf.supervisor.config import load_supervisor_config
 
     cfg = load_supervisor_config()
     # One handoff per episode and no session cap: the study sets who is helped, not a budget.
-    trig = cfg.trigger.model_copy(update={"max_handoffs_per_episode": 1 if help_step_given else 0,
+    trig = cfg.trigger.model_copy(update={"max_handoffs_per_episode": 1,
                                           "session_help_budget": 1.0, "min_step": 1})
     return cfg.model_copy(update={"trigger": trig})
 
@@ -142,7 +140,7 @@ def run_block(block: Block, *, source: Any = None, tau: float = 0.5) -> list[Run
     policy = build_policy(name, stack, robot, expert_noise=ExpertNoise(std_rad=block.noise_rad))
     dims = tap_dims(policy)
     taps = LatestTap(dims) if dims is not None else None
-    cfg = _supervisor(block.mode == "assisted")
+    cfg = _supervisor()
     safety = SafetyFilter(robot, cfg.safety, period_s=loop_cfg.period)
     schedule = ScheduledConfidence([(NEVER, NEVER)])
     hooks: list[Any] = [] if taps is None else [taps]
@@ -150,10 +148,10 @@ def run_block(block: Block, *, source: Any = None, tau: float = 0.5) -> list[Run
     if block.mode == "assisted":
         assist = AssistHook(cfg, robot.limits, sim_leader(stack, robot),
                             schedule if source is None else source, period_s=loop_cfg.period,
-                            tau=tau if source is not None else 0.5, safety=safety)
+                            tau=tau, safety=safety)  # the schedule reads 0 < tau from its step
         hooks.append(assist)
     hooks.append(SafetyFilterHook(safety))
-    trace = _Trace(taps) if taps is not None and block.mode == "passive" else None
+    trace = StepTrace(taps) if taps is not None and block.mode == "passive" else None
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
                        clock=stack.clock, env=stack.env, config=loop_cfg, hooks=hooks,
                        sinks=[] if trace is None else [trace], record_images=False)
@@ -173,7 +171,6 @@ def run_block(block: Block, *, source: Any = None, tau: float = 0.5) -> list[Run
                 alerts = [e[0] for e in notes["events"] if e[3] == "alert"]
                 run.alert_step = alerts[0] if alerts else None
                 run.handoffs, run.teleop_steps = int(notes["handoffs"]), int(notes["teleop_steps"])
-                run.help_steps = sum(s in HELPED for s in notes["state"])
             if trace is not None:
                 run.episode = trace.episode(uid(block.task, block.suite, seed), block.task,
                                             run.success)
@@ -209,7 +206,5 @@ def run_many(blocks: Sequence[Block], *, workers: int,
     os.environ.setdefault("MUJOCO_GL", "egl")
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
         futures = {pool.submit(run_block, b): b for b in blocks}
-        from concurrent.futures import as_completed
-
         for f in as_completed(futures):
             done(futures[f], f.result())

@@ -44,7 +44,6 @@ def _unit(text: str) -> float:
 class Risks:
     """running[i]: (T_i,) running-max risk of episode i (-inf: not armed yet)."""
 
-    name: str
     running: tuple[F64, ...]
 
     @property
@@ -62,8 +61,8 @@ def _running(step_risk: F64) -> F64:
     return out
 
 
-def risks_from_scores(name: str, scores: Sequence[F64]) -> Risks:
-    return Risks(name=name, running=tuple(_running(s) for s in scores))
+def risks_from_scores(scores: Sequence[F64]) -> Risks:
+    return Risks(running=tuple(_running(s) for s in scores))
 
 
 def random_risks(episodes: Sequence[Episode], horizon: dict[str, int]) -> Risks:
@@ -74,7 +73,7 @@ def random_risks(episodes: Sequence[Episode], horizon: dict[str, int]) -> Risks:
         r = np.full(e.length, -np.inf)
         r[at:] = _unit(e.uid)  # empty when the episode ended before its step
         out.append(_running(r))
-    return Risks(name="Random", running=tuple(out))
+    return Risks(running=tuple(out))
 
 
 def _order(episodes: Sequence[Episode], maxima: F64) -> npt.NDArray[np.int64]:

@@ -41,6 +41,7 @@ def test_quick_run_writes_every_table_and_figure(quick_run: Path) -> None:
     assert [p["method"] for p in res["references"]] == ["No Help", "Always Help", "Expert-only"]
     assert res["references"][1]["help_rate"] == 1.0
     assert 0 < res["max_teleop_steps"] <= 32 and res["max_handoffs"] == 1  # K = 4 chunks of 8
+    assert 0 <= res["requests_without_takeover"] < res["assisted_runs"]
     for p in res["points"]:
         if p["protocol"] == "retrospective":  # exact coverage of the fixed test set
             assert p["help_rate"] == pytest.approx(round(p["budget"] * res["test_episodes"])
@@ -59,6 +60,16 @@ def test_another_config_on_the_same_out_exits_2(quick_run: Path,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--quick", "--task", "cup_on_table", "--out", str(quick_run)]) == 2
     assert "differs in tasks" in capsys.readouterr().err
+
+
+def test_fresh_refuses_to_delete_a_directory_that_is_not_an_experiment_output(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    keep = tmp_path / "runs" / "episode.parquet"
+    keep.parent.mkdir()
+    keep.write_bytes(b"recorded data")
+    assert main(["--quick", "--out", str(keep.parent), "--fresh"]) == 2
+    assert "not an experiment output" in capsys.readouterr().err
+    assert keep.read_bytes() == b"recorded data"
 
 
 def test_unknown_task_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
