@@ -110,6 +110,17 @@ class NoisyExpert:
             rows[:, :7] += self._path.at(obs.step + np.arange(len(rows)))
         return PolicyOutput(actions=rows, features=self.features(obs))
 
+    def offset_at(self, step: int) -> FloatArray:
+        """(7,) the joint offset [rad] added to the row meant for control `step` (a chunk's row
+        i is meant for step origin + i, `runtime/chunks.py`): sent row minus this is the
+        expert's own row, the DART training target (`vlaconf-sim collect --noise`)."""
+        if self._path is None:
+            raise RuntimeError("NoisyExpert.offset_at before reset()")
+        if self.noise.std_rad == 0:
+            return np.zeros(7)
+        offset: FloatArray = self._path.at(np.array([step]))[0]
+        return offset
+
     def features(self, obs: Observation) -> FeatureTap:
         """The pooled tap of `obs`: key points (missing ones 0) and the task's one-hot."""
         visual = np.nan_to_num(environment_state(obs.sim_state), nan=0.0)

@@ -10,6 +10,9 @@ has a NaN action) are dropped. Targets: for the observation at step i, the chunk
 k = 0..H-1 are the recorded actions at steps i + k (the last action repeated past the episode end, flagged
 invalid); `vla_targets` turns them into the model's chunk targets. Recordings with an
 `observation.environment_state` column (sim demos) also give the task key points.
+Noise-injected demos (DART, `vlaconf-sim collect --noise`) also hold `action.expert`, the
+expert's own row before the injected offset: it is the target there, while the target in
+force (the chunk's base) still comes from `action`, what was actually sent.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from .motion import MAX_START_GAP
 
 SCENE_KEY = "observation.images.scene"
 ENV_KEY = "observation.environment_state"
+EXPERT_KEY = "action.expert"
 ENV_SIZE = 12  # vlaconf.sim.key_points.SIZE: 4 key points x (x, y, z)
 F32 = npt.NDArray[np.float32]
 
@@ -50,7 +54,8 @@ class DemoSet:
     """Every step of every used episode, concatenated.
 
     frames (N, S, S, 3) uint8; state (N, 8) f32 [rad x7, m]; action (N, 8) f32 absolute
-    [rad x7, closure]; episode_end (N,) int64: exclusive end index of the step's episode;
+    [rad x7, closure], the target rows (as sent; the expert's own in DART demos);
+    episode_end (N,) int64: exclusive end index of the step's episode;
     instruction (N,) index into `instructions`; tasks: task name per episode;
     env (N, 12) f32 task key points [m] (NaN where a recording has none, e.g. corrections);
     robot: the datasets' robot_type (one per DemoSet); commanded (N, 7) f32: the joint
@@ -123,8 +128,7 @@ def _read_episode(root: Path, info: dict[str, Any], index: int, length: int, cam
     for name in columns:
         if name not in have:
             raise DemoFormatError(f"{data_path}: field {name!r}: column missing")
-    if ENV_KEY in have:
-        columns.append(ENV_KEY)
+    columns += [k for k in (ENV_KEY, EXPERT_KEY) if k in have]
     steps = pq.read_table(data_path, columns=columns)
     s = np.asarray(steps.column("observation.state").to_pylist(), np.float32)
     a = np.asarray(steps.column("action").to_pylist(), np.float32)
@@ -136,14 +140,16 @@ def _read_episode(root: Path, info: dict[str, Any], index: int, length: int, cam
                               f"{len(f)} frames, metadata says {length}")
     # A recording ends on a 'hold' row whose action is NaN (no command): rows from the
     # first non-finite one on are not used.
-    bad = ~(np.isfinite(s).all(1) & np.isfinite(a).all(1))
+    label = (np.asarray(steps.column(EXPERT_KEY).to_pylist(), np.float32) if EXPERT_KEY in have
+             else a)
+    bad = ~(np.isfinite(s).all(1) & np.isfinite(a).all(1) & np.isfinite(label).all(1))
     n = int(np.argmax(bad)) if bad.any() else length
     if corrections:
         flags = np.asarray(steps.column("intervention").to_pylist(), bool)[:n]
         ranges = _runs(flags)
     else:
         ranges = [(0, n)] if n >= 2 else []
-    return s, a, commanded_joints(s, a), e, f, ranges
+    return s, label, commanded_joints(s, a), e, f, ranges
 
 
 def commanded_joints(state: F32, action: F32) -> F32:

@@ -14,8 +14,9 @@ them again (lockstep is deterministic: they fail again, at the cost of the time)
 from __future__ import annotations
 
 import asyncio
+import json
 import multiprocessing as mp
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,7 @@ import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from vlaconf.runtime.dataset_reader import DatasetReader
-from vlaconf.runtime.dataset_schema import ENVIRONMENT_STATE, base_schema
+from vlaconf.runtime.dataset_schema import ACTION_EXPERT, ENVIRONMENT_STATE, base_schema
 from vlaconf.runtime.episode import EpisodeResult, EpisodeSpec, StepRecord
 from vlaconf.runtime.recorder import EpisodeRecorder
 from vlaconf.sim.key_points import environment_state
@@ -33,10 +34,16 @@ from vlaconf.sim.key_points import environment_state
 
 @dataclass(frozen=True, kw_only=True)
 class CollectJob:
+    """noise_rad > 0: noise-injected demos (DART). The expert's rows plus a seeded OU joint
+    offset (`NoisyExpert`, this std [rad]) are sent, so the arm visits states off the
+    expert's path; the expert replans from the target in force and its own rows, recorded
+    as `action.expert`, are the corrections the VLA trains on."""
+
     task: str
     suite: str | None
     robot: str
     loop_config: str
+    noise_rad: float = 0.0
 
 
 @dataclass
@@ -44,6 +51,7 @@ class _Buffer:
     """Holds one episode's rows and frames (at record size) until it is judged."""
 
     sizes: dict[str, tuple[int, int]]
+    offset: Callable[[int], np.ndarray] | None = None  # step -> injected joint offset [rad]
     steps: list[tuple[dict[str, Any], dict[str, np.ndarray]]] = field(default_factory=list)
 
     def start_episode(self, spec: EpisodeSpec) -> None:
@@ -52,6 +60,10 @@ class _Buffer:
     def step(self, record: StepRecord) -> None:
         row = EpisodeRecorder.row(record)
         row[ENVIRONMENT_STATE.name] = environment_state(record.obs.sim_state)
+        if self.offset is not None:
+            expert = np.array(row["action"], np.float32)  # a hold's NaN row stays NaN
+            expert[:7] -= self.offset(record.step).astype(np.float32)
+            row[ACTION_EXPERT.name] = expert
         frames = {c: cv2.resize(record.obs.images[c], (w, h), interpolation=cv2.INTER_AREA)
                   if record.obs.images[c].shape[:2] != (h, w) else record.obs.images[c]
                   for c, (h, w) in self.sizes.items() if c in record.obs.images}
@@ -84,6 +96,7 @@ def record_sizes(task: Any) -> dict[str, tuple[int, int]]:
 def _episodes(job: CollectJob, seeds: list[int]) -> Iterator[Finished]:
     """Run `seeds` in one sim, yielding each episode as it finishes (nothing is held back)."""
     from vlaconf.drivers.description import load_robot
+    from vlaconf.policies.noisy_expert import ExpertNoise, NoisyExpert
     from vlaconf.runtime.config import load_loop_config
     from vlaconf.runtime.loop import ControlLoop
     from vlaconf.runtime.sim_stack import build_policy, build_sim_stack
@@ -92,9 +105,13 @@ def _episodes(job: CollectJob, seeds: list[int]) -> Iterator[Finished]:
     robot, task = load_robot(job.robot), load_task(job.task, job.suite)
     cfg = load_loop_config(job.loop_config)
     stack = build_sim_stack(robot, task, cfg, realtime=False)
-    buffer = _Buffer(record_sizes(task))
+    noisy = job.noise_rad > 0
+    policy = build_policy("noisy" if noisy else "scripted", stack, robot,
+                          expert_noise=ExpertNoise(std_rad=job.noise_rad) if noisy else None)
+    buffer = _Buffer(record_sizes(task),
+                     offset=policy.offset_at if isinstance(policy, NoisyExpert) else None)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
-                       policy=build_policy("scripted", stack, robot), clock=stack.clock,
+                       policy=policy, clock=stack.clock,
                        env=stack.env, config=cfg, sinks=[buffer], record_images=True)
     try:
         for seed in seeds:
@@ -144,6 +161,18 @@ def _results(job: CollectJob, seeds: list[int], workers: int) -> Iterator[Finish
                 p.terminate()
 
 
+def _check_columns(out: Path, extra: tuple[Any, ...]) -> None:
+    """Refuse to append to a dataset recorded with or without --noise the other way."""
+    info = out / "meta" / "info.json"
+    if not info.is_file():
+        return
+    have = ACTION_EXPERT.name in json.loads(info.read_text()).get("features", {})
+    if have != (ACTION_EXPERT in extra):
+        made = "with" if have else "without"
+        raise ValueError(f"{out}: recorded {made} --noise (column {ACTION_EXPERT.name!r}); "
+                         "collect the other kind into another directory")
+
+
 def done_seeds(out: Path) -> set[int]:
     if not (out / "meta" / "info.json").exists():
         return set()
@@ -162,9 +191,11 @@ def collect(job: CollectJob, *, out: Path, episodes: int, seed: int, workers: in
     counts = {"run": 0, "kept": 0, "succeeded": 0, "skipped": episodes - len(todo)}
     if not todo:
         return counts
+    extra_columns = (ENVIRONMENT_STATE, *((ACTION_EXPERT,) if job.noise_rad > 0 else ()))
+    _check_columns(out, extra_columns)
     recorder = EpisodeRecorder.open(out, cameras=record_sizes(task),
                                     loop=load_loop_config(job.loop_config), robot=job.robot,
-                                    schema=base_schema().with_columns(ENVIRONMENT_STATE))
+                                    schema=base_schema().with_columns(*extra_columns))
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("kept {task.fields[kept]}"), TimeRemainingColumn()]
     try:
@@ -177,7 +208,9 @@ def collect(job: CollectJob, *, out: Path, episodes: int, seed: int, workers: in
                     recorder.write_episode(task=job.task, instruction=fin.instruction,
                                            seed=fin.seed, steps=fin.steps, success=fin.success,
                                            first_success_step=fin.first_success_step,
-                                           extra={"reason": fin.reason, "suite": job.suite or "standard"})
+                                           extra={"reason": fin.reason,
+                                                  "suite": job.suite or "standard",
+                                                  "expert_noise_rad": job.noise_rad})
                     counts["kept"] += 1
                 bar.update(tid, advance=1, kept=counts["kept"])
     finally:

@@ -193,6 +193,13 @@ ENVIRONMENT_STATE = Column(name="observation.environment_state", dtype="float32"
                            unit="m", description="world (x, y, z) of up to 4 task key points "
                            "(sim demos only; NaN = no such point), see sim/key_points.py")
 
+#: Noise-injected demos only (DART, `vlaconf-sim collect --noise`): the expert's own row for
+#: this step, before the injected joint offset; `action` holds what was sent.
+ACTION_EXPERT = Column(name="action.expert", dtype="float32", shape=(8,),
+                       names=(*_JOINTS, "gripper"), unit="rad x7, 1",
+                       description="the scripted expert's target joints q1..q7 and gripper "
+                       "closure for this step before the injected offset (NaN on a hold)")
+
 #: Supervisor state name per step (a later issue).
 SUPERVISOR_STATE = Column(name="supervisor_state", dtype="string",
                           description="state of the safety supervisor at this step")

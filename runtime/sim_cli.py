@@ -35,6 +35,10 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--workers", type=int, default=2, help="parallel sim processes (default 2)")
     c.add_argument("--all", action="store_true",
                    help="keep every episode with its success label, not only successes")
+    c.add_argument("--noise", type=float, default=0.0, metavar="RAD",
+                   help="noise-injected demos (DART): send the expert's rows plus a seeded "
+                   "joint offset of this std [rad] and record the expert's own rows as "
+                   "action.expert, the recoveries the VLA trains on (default 0: plain demos)")
     c.add_argument("--robot-config", default="fr3", help="robot config name or path")
     c.add_argument("--loop-config", default="default", help="loop config name or path")
     return p
@@ -50,16 +54,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.episodes < 1 or args.workers < 1:
         print("error: --episodes and --workers must be at least 1", file=sys.stderr)
         return 2
+    if not 0.0 <= args.noise <= 0.05:
+        print(f"error: --noise must be in [0, 0.05] rad, got {args.noise}", file=sys.stderr)
+        return 2
     try:
         from vlaconf.sim.task_config import load_task
 
         load_task(args.task, args.suite)  # validate before any process starts
         job = CollectJob(task=args.task, suite=args.suite, robot=args.robot_config,
-                         loop_config=args.loop_config)
+                         loop_config=args.loop_config, noise_rad=args.noise)
         counts = collect(job, out=args.out, episodes=args.episodes, seed=args.seed,
                          workers=args.workers, keep_all=args.all)
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # e.g. appending noisy demos to plain ones
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"collected {args.task}: ran {counts['run']}, succeeded {counts['succeeded']}, "
           f"kept {counts['kept']}, skipped (already recorded) {counts['skipped']} -> {args.out}")

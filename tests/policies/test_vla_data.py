@@ -14,7 +14,7 @@ from vlaconf.policies.vla_data import DemoFormatError, load_demos
 from vlaconf.policies.vla_targets import Batcher, Normaliser
 from vlaconf.policies.vla_train import TrainConfig, train
 from vlaconf.policies.vla_vocab import Vocab
-from vlaconf.runtime.dataset_schema import VideoKey, base_schema
+from vlaconf.runtime.dataset_schema import ACTION_EXPERT, VideoKey, base_schema
 from vlaconf.runtime.dataset_writer import DatasetWriter
 from vlaconf.tests.policies.test_vla_model import TINY
 
@@ -23,10 +23,12 @@ INSTR = "put the cup on the black area of the table"
 
 def write_demos(root: Path, lengths: tuple[int, ...] = (12, 9, 7),
                 success: tuple[bool, ...] = (True, False, True),
-                teleop: tuple[range, ...] = ()) -> None:
-    """teleop: per episode, the steps recorded as interventions (source 'teleop')."""
+                teleop: tuple[range, ...] = (), dart_offset: float | None = None) -> None:
+    """teleop: per episode, the steps recorded as interventions (source 'teleop');
+    dart_offset: record `action.expert` as the sent action minus this on the joints."""
     key = VideoKey(name="observation.images.scene", height=48, width=64)
-    with DatasetWriter(root, schema=base_schema(), fps=15, robot_type="fr3",
+    schema = base_schema() if dart_offset is None else base_schema().with_columns(ACTION_EXPERT)
+    with DatasetWriter(root, schema=schema, fps=15, robot_type="fr3",
                        video_keys=(key,)) as w:
         for e, (n, ok) in enumerate(zip(lengths, success, strict=True)):
             w.start_episode(task="cup_on_table", instruction=INSTR, seed=e)
@@ -40,10 +42,14 @@ def write_demos(root: Path, lengths: tuple[int, ...] = (12, 9, 7),
                 frame = np.full((48, 64, 3), 20 * i % 255, np.uint8)
                 helped = e < len(teleop) and i in teleop[e] and not last
                 source = "hold" if last else "teleop" if helped else "policy"
-                w.add_step({"observation.state": q, "action": a, "elapsed_s": i / 15,
-                            "command_source": source,
-                            "cycle_time_ms": 1.0, "starved": False, "intervention": helped},
-                           frames={"observation.images.scene": frame})
+                row = {"observation.state": q, "action": a, "elapsed_s": i / 15,
+                       "command_source": source,
+                       "cycle_time_ms": 1.0, "starved": False, "intervention": helped}
+                if dart_offset is not None:
+                    expert = a.copy()
+                    expert[:7] -= np.float32(dart_offset)
+                    row[ACTION_EXPERT.name] = expert
+                w.add_step(row, frames={"observation.images.scene": frame})
             w.end_episode(success=ok, first_success_step=n - 1 if ok else None)
 
 
@@ -151,3 +157,17 @@ def test_corrections_need_the_intervention_column(tmp_path: Path) -> None:
     pq.write_table(pq.ParquetFile(data).read().drop_columns(["intervention"]), data)
     with pytest.raises(DemoFormatError, match="intervention"):
         load_demos([], 32, corrections=(root,))
+
+
+def test_dart_demos_train_on_the_expert_rows_from_the_sent_base(tmp_path: Path,
+                                                               demo_dir: Path) -> None:
+    root = tmp_path / "dart"
+    write_demos(root, dart_offset=0.02)
+    plain, dart = load_demos([demo_dir], 32), load_demos([root], 32)
+    assert len(plain) == len(dart)
+    # targets: the expert's own rows; the gripper column is the expert's too
+    np.testing.assert_allclose(dart.action[:, :7], plain.action[:, :7] - 0.02, atol=1e-6)
+    np.testing.assert_array_equal(dart.action[:, 7], plain.action[:, 7])
+    # the chunk's base is the target in force: what was sent, not what the expert wanted
+    assert dart.commanded is not None and plain.commanded is not None
+    np.testing.assert_array_equal(dart.commanded, plain.commanded)

@@ -62,10 +62,41 @@ def test_failures_are_dropped_unless_all(tmp_path: Path, capsys: pytest.CaptureF
     assert all(e.extra["reason"] == "time_limit" for e in eps)
 
 
+@pytest.mark.slow
+def test_noise_records_the_expert_rows_beside_the_sent_ones(tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]
+                                                            ) -> None:
+    from vlaconf.policies.noisy_expert import OUPath
+
+    out = tmp_path / "dart"
+    assert main(["collect", "--task", "cup_on_table", "--episodes", "1", "--seed", "3",
+                 "--out", str(out), "--workers", "1", "--noise", "0.01", "--all"]) == 0
+    reader = DatasetReader(out)
+    assert reader.episodes[0].extra["expert_noise_rad"] == 0.01
+    steps = reader.read_steps(0)
+    sent, expert = steps["action"], steps["action.expert"]
+    ok = np.isfinite(sent).all(1)
+    assert ok[:-1].all()  # only the final hold row is NaN
+    # The difference is the episode's OU path, step by step (row i of a chunk is meant for
+    # step origin + i): the same path NoisyExpert draws from the seed.
+    path = OUPath(7, 0.01, 1.0, 1 / 15, seed=3).at(np.arange(len(sent)))
+    np.testing.assert_allclose((sent - expert)[ok, :7], path[ok], atol=2e-6)
+    np.testing.assert_array_equal(sent[ok, 7], expert[ok, 7])
+    capsys.readouterr()
+    # Plain demos are not appended to noise-injected ones (the column would be missing).
+    assert main(["collect", "--task", "cup_on_table", "--episodes", "1", "--seed", "4",
+                 "--out", str(out), "--workers", "1"]) == 2
+    assert "recorded with --noise" in capsys.readouterr().err
+    assert len(DatasetReader(out).episodes) == 1
+
+
 def test_bad_arguments_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["collect", "--task", "cup_on_table", "--episodes", "0", "--out",
                  str(tmp_path / "x")]) == 2
     assert main(["collect", "--task", "cup_on_table", "--episodes", "1", "--suite", "fog",
                  "--out", str(tmp_path / "x")]) == 2
     assert "no suite 'fog'" in capsys.readouterr().err
+    assert main(["collect", "--task", "cup_on_table", "--episodes", "1", "--noise", "0.5",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "--noise must be in [0, 0.05]" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
