@@ -55,6 +55,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="give the head the predicted key points and the raw proprio")
     t.add_argument("--flow-samples", type=int, default=None,
                    help="flow-matching draws per sample and trunk pass")
+    t.add_argument("--attention", choices=("math", "default"), default=None,
+                   help="SDPA backend of the trunk (default: TrainConfig's, bench/vla_train.py)")
     i = sub.add_parser("info", help="print a checkpoint's header")
     i.add_argument("checkpoint", type=Path)
     s = sub.add_parser("serve", help="serve a checkpoint over openpi's websocket protocol")
@@ -113,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
                           max_episodes=args.max_episodes, model=_model_config(args))
         if args.flow_samples is not None:
             cfg = replace(cfg, flow_samples=args.flow_samples)
+        if args.attention is not None:
+            cfg = replace(cfg, attention=args.attention)
         command = shlex.join(["vlaconf-policy", *(sys.argv[1:] if argv is None else argv)])
         res = train(list(args.demos), args.out, cfg, resume=args.resume, command=command,
                     corrections=list(args.corrections))

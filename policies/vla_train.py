@@ -8,6 +8,7 @@ and at the end, so `resume=True` continues an interrupted or extended run.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -24,6 +25,17 @@ from .vla_kinematics import TcpKinematics
 from .vla_model import VLAConfig, VLAModel
 from .vla_targets import Batcher, ChunkSpace, Normaliser
 from .vla_vocab import Vocab
+
+ATTENTION = ("math", "default")
+
+
+def attention_context(backend: str) -> contextlib.AbstractContextManager[None]:
+    """The SDPA backend for the ops run inside (`TrainConfig.attention`)."""
+    if backend == "default":
+        return contextlib.nullcontext()
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    return sdpa_kernel(SDPBackend.MATH)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -55,7 +67,16 @@ class TrainConfig:
     control_hz: float = 15.0
     max_episodes: int | None = None
     progress: bool = True
+    # SDPA backend for the trunk's attention: "math" or "default" (torch's dispatch: on CPU
+    # its fused flash kernel, whose backward was 29 % of a step in a profile).
+    # `bench/vla_train.py` measures both in one run (docs/benchmarks.md).
+    attention: str = "math"
     model: VLAConfig = field(default_factory=VLAConfig)
+
+    def __post_init__(self) -> None:
+        if self.attention not in ATTENTION:
+            raise ValueError(f"TrainConfig.attention must be one of {ATTENTION}, "
+                             f"got {self.attention!r}")
 
 
 @dataclass(frozen=True)
@@ -126,7 +147,8 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "corrections": [str(d) for d in fixes], "episodes": len(demos.tasks),
                        "steps_in_demos": len(demos), "tasks": sorted(set(demos.tasks)),
                        "batch": cfg.batch, "lr": cfg.lr, "bf16": cfg.bf16,
-                       "flow_samples": cfg.flow_samples, "aux_weight": cfg.aux_weight})
+                       "flow_samples": cfg.flow_samples, "aux_weight": cfg.aux_weight,
+                       "attention": cfg.attention})
 
     def checkpoint(step: int, elapsed: float) -> None:
         provenance.update({"train_steps": step, "train_samples": samples0 + (step - step0)
@@ -156,13 +178,14 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        (step - step0) / cfg.max_steps if cfg.max_steps else 0.0)
             for g in opt.param_groups:
                 g["lr"] = _lr(step, cfg, frac)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            with (attention_context(cfg.attention),
+                  torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16)):
                 loss = model.loss(b["image"], b["words"], b["word_mask"], b["state"],
                                   b["actions"], b["action_valid"], generator=gen,
                                   flow_samples=cfg.flow_samples, env=b.get("env"),
                                   aux_weight=cfg.aux_weight)
             opt.zero_grad(set_to_none=True)
-            loss.backward()  # type: ignore[no-untyped-call]
+            loss.backward()  # type: ignore[no-untyped-call]  # the forward's kernel picks its own
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
             losses.append(float(loss.detach()))

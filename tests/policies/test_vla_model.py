@@ -147,3 +147,26 @@ def test_aux_in_context_hands_the_head_the_predicted_points_and_proprio() -> Non
     torch.testing.assert_close(out.context[:, 102:], _inputs(3, cfg)["state"])
     with pytest.raises(ValueError, match="aux_points"):
         VLAConfig(**{**TINY.to_json(), "stem_channels": (8, 16), "aux_in_context": True})
+
+
+def test_the_math_attention_backend_computes_the_same_loss_and_gradients() -> None:
+    from vlaconf.policies.vla_train import TrainConfig, attention_context
+
+    torch.manual_seed(0)
+    m = VLAModel(TINY).train()
+    x = _inputs(4, seed=5)
+    actions = torch.randn(4, 16, 8, generator=torch.Generator().manual_seed(6))
+    valid = torch.ones(4, 16, dtype=torch.bool)
+    grads = []
+    for backend in ("default", "math"):
+        m.zero_grad()
+        with attention_context(backend):
+            loss = m.loss(**x, actions=actions, action_valid=valid,
+                          generator=torch.Generator().manual_seed(7))
+        loss.backward()  # type: ignore[no-untyped-call]
+        grads.append((float(loss.detach()), [p.grad.clone() for p in m.parameters() if p.grad is not None]))
+    assert grads[0][0] == pytest.approx(grads[1][0], rel=1e-5)
+    for a, b in zip(grads[0][1], grads[1][1], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="attention"):
+        TrainConfig(attention="flash")
