@@ -28,7 +28,7 @@ from vlaconf.configs.loader import ConfigError
 from vlaconf.sim.tasks import STANDARD_SUITE
 
 from . import assist_stage, temporal
-from .config import TASKS, ExperimentConfig, quick, save_or_check
+from .config import TASKS, ExperimentConfig, policy_fields, quick, save_or_check
 from .pipeline import Study, save_json
 from .results_md import write_results
 
@@ -42,6 +42,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--task", default="all", help="'all' or comma-separated task names")
     p.add_argument("--out", type=Path, required=True, help="output directory (resumable)")
     p.add_argument("--quick", action="store_true", help="small counts for CI (not a measurement)")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="run the built-in VLA from this checkpoint (its token states are the "
+                   "features; the expert's demos get them from its trunk). Default: the noisy "
+                   "expert")
     p.add_argument("--workers", type=int, default=1, help="rollout processes (default 1)")
     p.add_argument("--rollouts", type=int, default=None, help="standard-suite rollouts per task")
     p.add_argument("--suite-rollouts", type=int, default=None, help="rollouts per shifted suite")
@@ -57,6 +61,7 @@ def _config(a: argparse.Namespace) -> ExperimentConfig:
     base = quick(tasks) if a.quick else ExperimentConfig(tasks=tasks)
     over = {k: v for k, v in (("rollouts", a.rollouts), ("suite_rollouts", a.suite_rollouts),
                               ("assist_episodes", a.assist_episodes)) if v is not None}
+    over.update(policy_fields(a.checkpoint, tasks))
     return ExperimentConfig(**{**base.model_dump(), **over})
 
 

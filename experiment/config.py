@@ -8,9 +8,10 @@ demos from 1000, standard-suite rollouts from 100, shifted-suite rollouts from 5
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, model_validator
 
@@ -35,7 +36,11 @@ class ExperimentConfig(StrictModel):
     rollouts (the paper: 30 per task); `bootstrap` resamples for the task-stratified CIs."""
 
     tasks: tuple[str, ...] = TASKS
-    policy: str = "noisy"  # the only policy with a feature tap the pipeline runs (docs/results.md)
+    # noisy: the scripted expert plus joint noise, key-point features (docs/results.md);
+    # builtin: the built-in VLA from `checkpoint`, its token states as features.
+    policy: Literal["noisy", "builtin"] = "noisy"
+    checkpoint: str | None = None  # builtin only: the VLA checkpoint file
+    checkpoint_sha256: str | None = None  # its hash, so a resume with another file is refused
     noise_rad: dict[str, Annotated[float, Field(ge=0.0, le=0.05)]] = DEFAULT_NOISE
     demos: Annotated[int, Field(ge=2)] = 40
     rollouts: Annotated[int, Field(ge=4)] = 200  # the issue's floor on the standard suite
@@ -61,9 +66,9 @@ class ExperimentConfig(StrictModel):
         bad_baselines = [b for b in self.baselines if b not in BASELINES]
         if bad_baselines:
             raise ValueError(f"baselines: unknown {bad_baselines} (known: {', '.join(BASELINES)})")
-        if self.policy != "noisy":
-            raise ValueError(f"policy: {self.policy!r} is not supported; only 'noisy' "
-                             "(the built-in VLA needs a shipped checkpoint, see docs/results.md)")
+        if (self.policy == "builtin") != (self.checkpoint is not None):
+            raise ValueError("checkpoint: policy 'builtin' needs a checkpoint and 'noisy' "
+                             f"takes none (policy {self.policy!r}, checkpoint {self.checkpoint!r})")
         for t in self.tasks:
             bad = [s for s in self.suites or () if s not in suite_names(t)]
             if bad:
@@ -75,6 +80,24 @@ class ExperimentConfig(StrictModel):
         """The shifted suites this run evaluates for `task` (never the standard one)."""
         names = self.suites if self.suites is not None else suite_names(task)
         return tuple(s for s in names if s != STANDARD_SUITE) if self.suite_rollouts else ()
+
+
+def policy_fields(checkpoint: Path | None, tasks: tuple[str, ...]) -> dict[str, Any]:
+    """The config's policy fields for a VLA checkpoint (None: the noisy expert); refuses a
+    file that is not a VLA checkpoint or was not trained on every task of the run."""
+    if checkpoint is None:
+        return {"policy": "noisy"}
+    from vlaconf.policies.vla_checkpoint import load
+
+    if not checkpoint.is_file():
+        raise ValueError(f"--checkpoint {checkpoint}: no such file")
+    trained = set(load(checkpoint).train.get("tasks", ()))  # VLACheckpointError: a ValueError
+    missing = [t for t in tasks if t not in trained]
+    if missing:
+        raise ValueError(f"{checkpoint}: trained on {sorted(trained)}, not on {missing}; "
+                         "pass --task with the tasks it was trained on")
+    digest = hashlib.sha256(checkpoint.read_bytes()).hexdigest()
+    return {"policy": "builtin", "checkpoint": str(checkpoint), "checkpoint_sha256": digest}
 
 
 def quick(tasks: tuple[str, ...]) -> ExperimentConfig:

@@ -49,6 +49,11 @@ class Study:
     workers: int = 1
     progress: bool = True
 
+    @property
+    def policy(self) -> dict[str, Any]:
+        """The Block fields naming the run's policy."""
+        return {"policy": self.cfg.policy, "checkpoint": self.cfg.checkpoint}
+
     # --- rollouts -----------------------------------------------------------------------
     def passive(self, label: str, blocks: Sequence[Block], where: Path) -> list[Episode]:
         """Run every block whose shard is missing; return all episodes under `where`."""
@@ -69,7 +74,8 @@ class Study:
 
     def demos(self, task: str) -> list[Episode]:
         seeds = tuple(range(DEMO_SEED, DEMO_SEED + self.cfg.demos))
-        whole = Block(task=task, suite=STANDARD_SUITE, mode="passive", seeds=seeds, noise_rad=0.0)
+        whole = Block(task=task, suite=STANDARD_SUITE, mode="demo", seeds=seeds, noise_rad=0.0,
+                      **self.policy)
         eps = self.passive(f"demos {task}", split_blocks(whole, BLOCK), self.out / task / "demos")
         return [e for e in eps if e.success]
 
@@ -77,7 +83,7 @@ class Study:
         n, base = ((self.cfg.rollouts, ROLLOUT_SEED) if suite == STANDARD_SUITE
                    else (self.cfg.suite_rollouts, SUITE_SEED))
         whole = Block(task=task, suite=suite, mode="passive", seeds=tuple(range(base, base + n)),
-                      noise_rad=self.cfg.noise_rad[task])
+                      noise_rad=self.cfg.noise_rad[task], **self.policy)
         return self.passive(f"rollouts {task}/{suite}", split_blocks(whole, BLOCK),
                             self.out / task / suite)
 
@@ -92,7 +98,7 @@ class Study:
             whole = Block(task=task, suite=STANDARD_SUITE, mode=mode,  # type: ignore[arg-type]
                           seeds=tuple(w[1] for w in mine), noise_rad=self.cfg.noise_rad[task],
                           help_steps=tuple(int(w[2]) for w in mine if w[2] is not None)
-                          if mode == "assisted" else ())
+                          if mode == "assisted" else (), **self.policy)
             blocks += split_blocks(whole, BLOCK)
         with _bar(label, self.progress) as bar:
             job = bar.add_task("", total=len(todo))

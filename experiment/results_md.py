@@ -23,6 +23,18 @@ POLICY_NOTE = (
     "layout, robot start pose and paraphrase can.")
 
 
+def policy_note(cfg: ExperimentConfig) -> str:
+    """What the rollouts ran and what their features are."""
+    if cfg.policy == "noisy":
+        return POLICY_NOTE
+    return (f"**Policy.** Every rollout here is the *built-in VLA* from `{cfg.checkpoint}` "
+            f"(sha256 `{(cfg.checkpoint_sha256 or '')[:12]}`, `policies/builtin_vla.py`), its "
+            "flow started from zero noise. `features.visual` and `features.language` are the "
+            "masked means of its visual and language token states at the checkpoint's tap "
+            "layer; the demos are the scripted expert acting, with the VLA's trunk run on the "
+            "same observations (`policies/shadow.py`).")
+
+
 def _figures(out: Path, cfg: ExperimentConfig, curves: dict[str, Any], assist: dict[str, Any]
              ) -> dict[str, str]:
     figs = out / "results_figures"
@@ -63,9 +75,9 @@ def write_results(out: Path, cfg: ExperimentConfig, *, tables: dict[str, Any],
         "",
         *(f"- `{r['command']}`: {r['minutes']:.1f} min, {r['workers']} worker(s)" for r in history),
         "",
-        POLICY_NOTE,
+        policy_note(cfg),
         "",
-        f"- Noise: {noise}.",
+        f"- Noise: {noise}." if cfg.policy == "noisy" else "- Noise: none injected.",
         f"- Seeds: {cfg.demos} expert demos per task from seed {DEMO_SEED} (successful ones train "
         f"the heads); {cfg.rollouts} standard-suite rollouts per task from seed {ROLLOUT_SEED}; "
         f"{cfg.suite_rollouts} rollouts per shifted suite from seed {SUITE_SEED}.",

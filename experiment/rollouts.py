@@ -12,6 +12,9 @@ MuJoCo stack, with the safety filter last, as `vlaconf-deploy` runs it:
   arm) claims after its 0.5 s reaction time, drives for at most K = 4 chunks of 8 steps
   and hands back; one handoff per episode (the paper's setting), no session budget.
 - `expert`: the scripted expert alone (the Expert-only reference).
+- `demo`: the scripted expert acting, with the policy's features of the same observations
+  (the estimator's demos): the noisy expert at zero noise, or for the built-in VLA its
+  trunk run beside the expert (`FeatureShadow`).
 
 Why a help *step* and not a live trigger: lockstep episodes are deterministic (same seed,
 same commands, same physics), so until its first alert an assisted episode is its passive
@@ -28,21 +31,22 @@ import logging
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
 
 from vlaconf.confidence.episodes import Episode
 
-Mode = Literal["passive", "assisted", "expert"]
+Mode = Literal["demo", "passive", "assisted", "expert"]
 NEVER = 10**9  # a help step past any episode: the assisted run is the passive one
 
 
 @dataclass(frozen=True, kw_only=True)
 class Block:
     """One worker's job: `seeds` of one task and suite in one mode (`help_steps` per seed,
-    0-based control steps, for `assisted`)."""
+    0-based control steps, for `assisted`), with `policy` ('noisy' at `noise_rad`, or
+    'builtin' from `checkpoint`)."""
 
     task: str
     suite: str
@@ -50,6 +54,8 @@ class Block:
     seeds: tuple[int, ...]
     noise_rad: float
     help_steps: tuple[int, ...] = ()
+    policy: str = "noisy"
+    checkpoint: str | None = None
 
 
 @dataclass
@@ -102,6 +108,36 @@ def uid(task: str, suite: str, seed: int) -> str:
     return f"{task}/{suite}/{seed}"
 
 
+def load_loop_config_and_robot() -> tuple[Any, Any]:
+    from vlaconf.drivers.description import load_robot
+    from vlaconf.runtime.config import load_loop_config
+
+    return load_robot("fr3"), load_loop_config("default")
+
+
+def block_policy(block: Block, stack: Any, robot: Any) -> Any:
+    """The policy a block runs: see the module docstring for each mode."""
+    from pathlib import Path
+
+    from vlaconf.policies.builtin_vla import BuiltinVLA
+    from vlaconf.policies.noisy_expert import ExpertNoise
+    from vlaconf.policies.shadow import FeatureShadow
+    from vlaconf.runtime.sim_stack import build_policy
+
+    if block.mode == "expert":
+        return build_policy("scripted", stack, robot)
+    if block.policy == "noisy":
+        std = 0.0 if block.mode == "demo" else block.noise_rad
+        return build_policy("noisy", stack, robot, expert_noise=ExpertNoise(std_rad=std))
+    if block.checkpoint is None:
+        raise ValueError(f"block of {block.task}: policy {block.policy!r} needs a checkpoint")
+    vla = build_policy("builtin", stack, robot, checkpoint=Path(block.checkpoint))
+    assert isinstance(vla, BuiltinVLA)
+    if block.mode == "demo":
+        return FeatureShadow(build_policy("scripted", stack, robot), vla)
+    return vla
+
+
 def _supervisor() -> Any:
     from vlaconf.supervisor.config import load_supervisor_config
 
@@ -119,25 +155,21 @@ def run_block(block: Block, *, source: Any = None, tau: float = 0.5) -> list[Run
     `tau` instead of the help-step schedule, to check the two agree."""
     import torch
 
-    from vlaconf.drivers.description import load_robot
-    from vlaconf.policies.noisy_expert import ExpertNoise
     from vlaconf.runtime.assist import AssistHook
-    from vlaconf.runtime.config import load_loop_config
     from vlaconf.runtime.episode import EpisodeSpec
     from vlaconf.runtime.features import LatestTap, tap_dims
     from vlaconf.runtime.loop import ControlLoop
-    from vlaconf.runtime.sim_stack import build_policy, build_sim_stack, sim_leader
+    from vlaconf.runtime.sim_stack import build_sim_stack, sim_leader
     from vlaconf.runtime.sources import ScheduledConfidence
     from vlaconf.sim.task_config import load_task
     from vlaconf.supervisor.safety import SafetyFilter, SafetyFilterHook
 
     torch.set_num_threads(1)
     logging.getLogger("vlaconf").setLevel(logging.ERROR)  # clamps are counted in the notes
-    robot, loop_cfg = load_robot("fr3"), load_loop_config("default")
+    robot, loop_cfg = load_loop_config_and_robot()
     task = load_task(block.task, block.suite)
     stack = build_sim_stack(robot, task, loop_cfg, realtime=False)
-    name = "scripted" if block.mode == "expert" else "noisy"
-    policy = build_policy(name, stack, robot, expert_noise=ExpertNoise(std_rad=block.noise_rad))
+    policy = block_policy(block, stack, robot)
     dims = tap_dims(policy)
     taps = LatestTap(dims) if dims is not None else None
     cfg = _supervisor()
@@ -151,7 +183,7 @@ def run_block(block: Block, *, source: Any = None, tau: float = 0.5) -> list[Run
                             tau=tau, safety=safety)  # the schedule reads 0 < tau from its step
         hooks.append(assist)
     hooks.append(SafetyFilterHook(safety))
-    trace = StepTrace(taps) if taps is not None and block.mode == "passive" else None
+    trace = StepTrace(taps) if taps is not None and block.mode in ("passive", "demo") else None
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
                        clock=stack.clock, env=stack.env, config=loop_cfg, hooks=hooks,
                        sinks=[] if trace is None else [trace], record_images=False)
@@ -186,9 +218,7 @@ def split_blocks(block: Block, size: int) -> list[Block]:
     out = []
     for lo in range(0, len(block.seeds), size):
         hs = block.help_steps[lo:lo + size] if block.help_steps else ()
-        out.append(Block(task=block.task, suite=block.suite, mode=block.mode,
-                         seeds=block.seeds[lo:lo + size], noise_rad=block.noise_rad,
-                         help_steps=hs))
+        out.append(replace(block, seeds=block.seeds[lo:lo + size], help_steps=hs))
     return out
 
 

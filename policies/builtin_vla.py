@@ -25,6 +25,7 @@ from .motion import plan_start
 from .vla_checkpoint import VLACheckpoint, load
 from .vla_data import resize
 from .vla_kinematics import kinematics, proprio_features
+from .vla_model import TrunkOutput
 
 
 class BuiltinVLA:
@@ -67,6 +68,11 @@ class BuiltinVLA:
         return PolicyMetadata(name="builtin-vla", chunk=self.cfg.chunk,
                               control_hz=self.ckpt.control_hz, uses_images=True)
 
+    @property
+    def tap_widths(self) -> tuple[int, int]:
+        """(visual, language) widths of the pooled tap: the trunk's width, both."""
+        return self.cfg.d_model, self.cfg.d_model
+
     def reset(self, *, instruction: str, seed: int) -> None:
         """Tokenise the instruction and reseed the flow noise (same seed, same chunks)."""
         words, mask = self.ckpt.vocab.encode(instruction, self.cfg.max_words)
@@ -85,28 +91,38 @@ class BuiltinVLA:
         img = resize(frame, self.cfg.input_size)
         return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 255.0
 
+    def _trunk(self, obs: Observation) -> tuple[TrunkOutput, np.ndarray]:
+        """One trunk pass over `obs`; returns its output and the chunk's base (the target in
+        force, as the demos' chunks start)."""
+        base = plan_start(obs, None)
+        feats = proprio_features(self._kin, obs.state[None], base[None])[0]
+        s = torch.from_numpy(self.ckpt.norm.norm_state(feats))[None]
+        return self.model.trunk(self._image(obs), self._words, self._mask, s), base
+
+    def _tap(self, out: TrunkOutput) -> FeatureTap:
+        return FeatureTap(visual=out.visual[0].float().numpy().copy(), visual_mask=None,
+                          language=out.language[0].float().numpy().copy(),
+                          language_mask=out.language_mask[0].numpy().copy(),
+                          layer=self.cfg.tap_layer)
+
+    @torch.inference_mode()
+    def features(self, obs: Observation) -> FeatureTap:
+        """The tap of `obs` alone: one trunk pass, no flow steps (`FeatureShadow`)."""
+        return self._tap(self._trunk(obs)[0])
+
     @torch.inference_mode()
     def infer(self, obs: Observation) -> PolicyOutput:
         """actions (H, 8): absolute joint targets [rad] and gripper closure in [0, 1],
         clipped to the demos' joint range (plus a 0.05 rad margin). A tcp_delta model's
         chunk (TCP motions from the observed pose) goes through IK first."""
-        state = obs.state
         norm = self.ckpt.norm
-        base = plan_start(obs, None)  # the target in force, as the demos' chunks start
-        feats = proprio_features(self._kin, state[None], base[None])[0]
-        s = torch.from_numpy(norm.norm_state(feats))[None]
-        out = self.model.trunk(self._image(obs), self._words, self._mask, s)
+        out, base = self._trunk(obs)
         normed = self.model.sample(out.context, self.flow_steps, generator=self._gen,
                                    noise_scale=self.noise_scale)[0].numpy()
         if self._kin is None:
-            actions = norm.absolute(normed, state)
+            actions = norm.absolute(normed, obs.state)
         else:
             actions = norm.clip(self._kin.to_joints(base, norm.denorm_actions(normed)))
         if self.gripper_threshold is not None:
             actions[:, 7] = (actions[:, 7] > self.gripper_threshold).astype(np.float64)
-        tap = FeatureTap(visual=out.visual[0].float().numpy().copy(), visual_mask=None,
-                         language=out.language[0].float().numpy().copy(),
-                         language_mask=out.language_mask[0].numpy().copy(),
-                         layer=self.cfg.tap_layer)
-        return PolicyOutput(actions=actions, features=tap)
-
+        return PolicyOutput(actions=actions, features=self._tap(out))

@@ -76,3 +76,20 @@ def test_unknown_task_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert main(["--task", "cup", "--out", str(tmp_path / "x")]) == 2
     assert "tasks" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_checkpoint_that_is_missing_or_untrained_on_a_task_exits_2(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from vlaconf.policies.vla_checkpoint import save
+    from vlaconf.tests.policies.test_vla_policy import tiny_checkpoint
+
+    assert main(["--quick", "--out", str(tmp_path / "x"), "--checkpoint",
+                 str(tmp_path / "none.safetensors")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    ck = tiny_checkpoint()
+    ck.train["tasks"] = ["cup_on_table"]
+    save(ck, tmp_path / "cup.safetensors")
+    assert main(["--quick", "--out", str(tmp_path / "x"), "--checkpoint",
+                 str(tmp_path / "cup.safetensors")]) == 2
+    assert "not on ['duck_into_cooker', 'fold_towel']" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

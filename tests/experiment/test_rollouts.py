@@ -69,3 +69,28 @@ def test_blocks_split_seeds_and_help_steps_together() -> None:
     parts = split_blocks(b, 2)
     assert [p.seeds for p in parts] == [(1, 2), (3,)]
     assert [p.help_steps for p in parts] == [(5, 6), (7,)]
+
+
+def test_builtin_vla_demos_and_rollouts_carry_its_token_features(tmp_path: Path) -> None:
+    from vlaconf.drivers.description import load_robot
+    from vlaconf.policies.vla_checkpoint import save
+    from vlaconf.tests.policies.test_vla_policy import tiny_checkpoint
+
+    ck = tiny_checkpoint()
+    # A small box around home: random weights cannot command a wild motion.
+    home = np.asarray(load_robot("fr3").home, np.float32)
+    ck.norm.action_low[:7], ck.norm.action_high[:7] = home - 0.05, home + 0.05
+    path = tmp_path / "vla.safetensors"
+    save(ck, path)
+    kw = {"task": "cup_on_table", "suite": "standard", "noise_rad": 0.0, "policy": "builtin",
+          "checkpoint": str(path)}
+    (demo,) = run_block(Block(mode="demo", seeds=(1000,), **kw))  # type: ignore[arg-type]
+    (roll,) = run_block(Block(mode="passive", seeds=(100,), **kw))  # type: ignore[arg-type]
+    assert demo.success and not roll.success  # the expert acts in a demo, the VLA in a rollout
+    d = ck.model.cfg.d_model
+    for run in (demo, roll):
+        assert run.episode is not None
+        n = len(run.episode.proprio)
+        assert n >= run.steps and run.episode.visual.shape == run.episode.language.shape == (n, d)
+    # The same trunk on other observations: the features tell demo from rollout.
+    assert not np.allclose(demo.episode.visual[-1], roll.episode.visual[-1])  # type: ignore[union-attr]

@@ -54,6 +54,7 @@ def test_a_resumed_run_with_another_config_is_refused(tmp_path: Path) -> None:
 @pytest.mark.parametrize(("kw", "field"), [({"tasks": ("cup",)}, "tasks"),
                                            ({"suites": ("fog",)}, "suites"),
                                            ({"policy": "builtin"}, "policy"),
+                                           ({"checkpoint": "vla.safetensors"}, "checkpoint"),
                                            ({"baselines": ("svm",)}, "baselines"),
                                            ({"budgets": (0.1, 1.5)}, "budgets")])
 def test_bad_config_names_the_field(kw: dict, field: str) -> None:
