@@ -32,7 +32,7 @@ import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 
@@ -54,7 +54,7 @@ class Block:
     seeds: tuple[int, ...]
     noise_rad: float
     help_steps: tuple[int, ...] = ()
-    policy: str = "noisy"
+    policy: Literal["noisy", "builtin"] = "noisy"
     checkpoint: str | None = None
 
 
@@ -108,13 +108,6 @@ def uid(task: str, suite: str, seed: int) -> str:
     return f"{task}/{suite}/{seed}"
 
 
-def load_loop_config_and_robot() -> tuple[Any, Any]:
-    from vlaconf.drivers.description import load_robot
-    from vlaconf.runtime.config import load_loop_config
-
-    return load_robot("fr3"), load_loop_config("default")
-
-
 def block_policy(block: Block, stack: Any, robot: Any) -> Any:
     """The policy a block runs: see the module docstring for each mode."""
     from pathlib import Path
@@ -131,8 +124,7 @@ def block_policy(block: Block, stack: Any, robot: Any) -> Any:
         return build_policy("noisy", stack, robot, expert_noise=ExpertNoise(std_rad=std))
     if block.checkpoint is None:
         raise ValueError(f"block of {block.task}: policy {block.policy!r} needs a checkpoint")
-    vla = build_policy("builtin", stack, robot, checkpoint=Path(block.checkpoint))
-    assert isinstance(vla, BuiltinVLA)
+    vla = cast(BuiltinVLA, build_policy("builtin", stack, robot, checkpoint=Path(block.checkpoint)))
     if block.mode == "demo":
         return FeatureShadow(build_policy("scripted", stack, robot), vla)
     return vla
@@ -155,7 +147,9 @@ def run_block(block: Block, *, source: Any = None, tau: float = 0.5) -> list[Run
     `tau` instead of the help-step schedule, to check the two agree."""
     import torch
 
+    from vlaconf.drivers.description import load_robot
     from vlaconf.runtime.assist import AssistHook
+    from vlaconf.runtime.config import load_loop_config
     from vlaconf.runtime.episode import EpisodeSpec
     from vlaconf.runtime.features import LatestTap, tap_dims
     from vlaconf.runtime.loop import ControlLoop
@@ -166,7 +160,7 @@ def run_block(block: Block, *, source: Any = None, tau: float = 0.5) -> list[Run
 
     torch.set_num_threads(1)
     logging.getLogger("vlaconf").setLevel(logging.ERROR)  # clamps are counted in the notes
-    robot, loop_cfg = load_loop_config_and_robot()
+    robot, loop_cfg = load_robot("fr3"), load_loop_config("default")
     task = load_task(block.task, block.suite)
     stack = build_sim_stack(robot, task, loop_cfg, realtime=False)
     policy = block_policy(block, stack, robot)

@@ -116,8 +116,6 @@ class NoisyExpert:
         expert's own row, the DART training target (`vlaconf-sim collect --noise`)."""
         if self._path is None:
             raise RuntimeError("NoisyExpert.offset_at before reset()")
-        if self.noise.std_rad == 0:
-            return np.zeros(7)
         offset: FloatArray = self._path.at(np.array([step]))[0]
         return offset
 

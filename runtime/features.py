@@ -79,14 +79,11 @@ class TapDims:
 
 
 def tap_dims(policy: Any) -> TapDims | None:
-    """The pooled tap widths of a feature-tapping policy (the built-in VLA, or one declaring
-    `tap_widths` such as `NoisyExpert`, also inside wrappers that keep it as `.policy` or
-    `.inner`: `JudgedPolicy`, `PreparingPolicy`), None for a policy without features."""
-    from vlaconf.policies.builtin_vla import BuiltinVLA
-
+    """The pooled tap widths of a feature-tapping policy (one declaring `tap_widths`: the
+    built-in VLA, `NoisyExpert`, `FeatureShadow`), also inside wrappers that keep it as
+    `.policy` or `.inner` (`JudgedPolicy`, `PreparingPolicy`); None for a policy without
+    features."""
     while True:
-        if isinstance(policy, BuiltinVLA):
-            return TapDims(visual=policy.cfg.d_model, language=policy.cfg.d_model)
         widths = getattr(policy, "tap_widths", None)
         if widths is not None:
             return TapDims(visual=int(widths[0]), language=int(widths[1]))

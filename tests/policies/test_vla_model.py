@@ -158,13 +158,18 @@ def test_the_math_attention_backend_computes_the_same_loss_and_gradients() -> No
     actions = torch.randn(4, 16, 8, generator=torch.Generator().manual_seed(6))
     valid = torch.ones(4, 16, dtype=torch.bool)
     grads = []
+    ops: dict[str, set[str]] = {}
     for backend in ("default", "math"):
         m.zero_grad()
-        with attention_context(backend):
+        with torch.profiler.profile() as prof, attention_context(backend):
             loss = m.loss(**x, actions=actions, action_valid=valid,
                           generator=torch.Generator().manual_seed(7))
+        ops[backend] = {e.key for e in prof.key_averages()}
         loss.backward()  # type: ignore[no-untyped-call]
         grads.append((float(loss.detach()), [p.grad.clone() for p in m.parameters() if p.grad is not None]))
+    # The backend really changes: torch's fused CPU kernel runs by default, never under math.
+    fused = "aten::_scaled_dot_product_flash_attention_for_cpu"
+    assert fused in ops["default"] and fused not in ops["math"]
     assert grads[0][0] == pytest.approx(grads[1][0], rel=1e-5)
     for a, b in zip(grads[0][1], grads[1][1], strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
