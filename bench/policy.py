@@ -13,6 +13,9 @@ the default-size model with random weights (same cost) and no episodes are run.
 The issue's target band is 50-90 % per task; a rate outside it is printed as measured.
 `--workers N` runs the seeds in N processes (one sim and one torch thread each).
 `--execute-steps N` overrides the loop's chunk rows executed per inference (default config 8).
+Each failed seed is printed as a comment with the task's final judged state (`TaskStatus`:
+e.g. the duck's lid angle and position, the towel's mirror and corner distances), so a
+rate of 0 says which stage the policy did not reach.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import argparse
 import asyncio
 import multiprocessing as mp
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -77,9 +80,26 @@ class RunOptions:
     execute_steps: int | None = None  # chunk rows per inference; None = the loop config's
 
 
+def describe(status: object, reason: str) -> str:
+    """One line of a failed episode's final `TaskStatus` (floats rounded, mm-scale kept)."""
+    parts = [f"reason={reason}"]
+    for key, value in asdict(status).items():  # type: ignore[call-overload]
+        if key == "success":
+            continue
+        if isinstance(value, float):
+            value = round(value, 3)
+        elif isinstance(value, tuple):
+            value = tuple(round(float(v), 3) for v in value)
+        parts.append(f"{key}={value}")
+    return " ".join(parts)
+
+
+Failure = tuple[int, str]  # (seed, `describe` line)
+
+
 def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], opts: RunOptions,
-              progress: bool = True) -> list[int]:
-    """Run one lockstep episode per seed; returns the failed seeds."""
+              progress: bool = True) -> list[Failure]:
+    """Run one lockstep episode per seed; returns the failed seeds with their final state."""
     from vlaconf.drivers.description import load_robot
     from vlaconf.runtime.config import LoopConfig
     from vlaconf.runtime.episode import EpisodeSpec
@@ -99,7 +119,7 @@ def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], opts
                         noise_scale=opts.noise_scale)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
                        policy=policy, clock=stack.clock, env=stack.env, config=cfg)
-    failed: list[int] = []
+    failed: list[Failure] = []
     try:
         with Progress(transient=True, disable=not progress) as bar:
             job = bar.add_task(f"{task_name} builtin VLA", total=len(seeds))
@@ -109,7 +129,7 @@ def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], opts
                                    start_pose=robot.home, time_limit_s=task.time_limit_s)
                 result = asyncio.run(loop.run_episode(spec))
                 if not result.success:
-                    failed.append(seed)
+                    failed.append((seed, describe(stack.world.status(), result.reason)))
                 bar.advance(job)
     finally:
         loop.close()
@@ -117,13 +137,13 @@ def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], opts
     return failed
 
 
-def _run_part(args: tuple[Path, str, list[int], RunOptions]) -> list[int]:
+def _run_part(args: tuple[Path, str, list[int], RunOptions]) -> list[Failure]:
     path, task, seeds, opts = args
     return run_seeds(path, task, seeds, opts, progress=False)
 
 
 def run_task(ckpt: VLACheckpoint, path: Path, task_name: str, episodes: int, seed: int,
-             opts: RunOptions, workers: int) -> tuple[float, list[int]]:
+             opts: RunOptions, workers: int) -> tuple[float, list[Failure]]:
     seeds = list(range(seed, seed + episodes))
     if workers <= 1:
         failed = run_seeds(ckpt, task_name, seeds, opts)
@@ -169,7 +189,9 @@ def main() -> None:
         band = "inside" if 0.5 <= rate <= 0.9 else "OUTSIDE"
         print(f"# {name}: {args.episodes} episodes from seed {args.seed} in "
               f"{time.perf_counter() - t0:.1f} s, {band} the 50-90 % target band; "
-              f"failed seeds: {failed or 'none'}")
+              f"failed seeds: {[s for s, _ in failed] or 'none'}")
+        for seed, line in failed:
+            print(f"#   {name} seed {seed}: {line}")
 
 
 if __name__ == "__main__":

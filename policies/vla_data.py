@@ -2,7 +2,7 @@
 
 The LeRobot v3 layout is read with pyarrow (meta/episodes, data/ parquet) and PyAV
 (videos/ mp4): `policies/` must not import `runtime/`. Frames are resized to
-S x S (INTER_AREA) once at load time and kept as uint8 in memory
+S x S (INTER_AREA) once at load time and kept as uint8 in memory, in one array
 (S = 128: 48 KiB a frame, about 0.5 GB for 10^4 steps).
 
 Rows from the first non-finite state or action on (the final 'hold' row of a recording
@@ -162,20 +162,25 @@ def commanded_joints(state: F32, action: F32) -> F32:
     return out
 
 
-def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
-               max_episodes: int | None = None, corrections: tuple[Path, ...] = ()) -> DemoSet:
-    """Successful (or unlabelled, uninterrupted) episodes of every dataset in `roots`.
+@dataclass(frozen=True)
+class _Pick:
+    """One episode chosen from the metadata, before any of it is decoded."""
 
-    Datasets in `corrections` (also listed in `roots` or not) are assisted rollouts
-    (DAgger): from them only the runs of consecutive `intervention` rows are used, each
-    as an episode of its own, whatever the episode's outcome: the expert's commands
-    from states the policy itself reached.
-    """
-    frames, states, actions, envs, commands, ends, instr = [], [], [], [], [], [], []
+    root: Path
+    info: dict[str, Any]
+    index: int
+    length: int
+    text: str
+    task: str
+    corrections: bool
+
+
+def _pick_episodes(roots: list[Path], camera: str, corrections: tuple[Path, ...]
+                   ) -> tuple[list[_Pick], set[str]]:
+    """Successful (or unlabelled, uninterrupted) episodes of `roots` from their metadata
+    alone, plain datasets first, and the robot types seen."""
+    picks: list[_Pick] = []
     robots: set[str] = set()
-    instructions: list[str] = []
-    tasks: list[str] = []
-    total = 0
     fix = {Path(c).resolve() for c in corrections}
     plain = [r for r in roots if Path(r).resolve() not in fix]
     for root in [*plain, *corrections]:
@@ -187,8 +192,7 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
         if camera not in info.get("features", {}):
             raise DemoFormatError(f"{info_path}: field 'features.{camera}': missing")
         is_fix = Path(root).resolve() in fix
-        ep_files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
-        for ep_path in ep_files:
+        for ep_path in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
             table = pq.read_table(ep_path)
             rows = zip(_col(table, "episode_index", ep_path), _col(table, "length", ep_path),
                        _col(table, "instruction", ep_path), _col(table, "task_name", ep_path),
@@ -197,29 +201,56 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
             for index, length, text, task, success, interrupted in rows:
                 if (success is False and not is_fix) or interrupted or length < 2:
                     continue
-                if max_episodes is not None and len(tasks) >= max_episodes:
-                    break
-                s, a, c, e, f, ranges = _read_episode(root, info, index, length, camera, image_size,
-                                                is_fix)
-                if text not in instructions:
-                    instructions.append(text)
-                for lo, hi in ranges:
-                    total += hi - lo
-                    frames.append(f[lo:hi])
-                    states.append(s[lo:hi])
-                    actions.append(a[lo:hi])
-                    envs.append(e[lo:hi])
-                    commands.append(c[lo:hi])
-                    ends.append(np.full(hi - lo, total, np.int64))
-                    instr.append(np.full(hi - lo, instructions.index(text), np.int64))
-                    tasks.append(task)
+                picks.append(_Pick(root, info, int(index), int(length), str(text), str(task),
+                                   is_fix))
+    return picks, robots
+
+
+def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
+               max_episodes: int | None = None, corrections: tuple[Path, ...] = ()) -> DemoSet:
+    """Successful (or unlabelled, uninterrupted) episodes of every dataset in `roots`.
+
+    Datasets in `corrections` (also listed in `roots` or not) are assisted rollouts
+    (DAgger): from them only the runs of consecutive `intervention` rows are used, each
+    as an episode of its own, whatever the episode's outcome: the expert's commands
+    from states the policy itself reached.
+
+    Memory: the frame array is allocated once, from the metadata's episode lengths, and
+    each episode is decoded into its slice, so the peak is about one copy of the frames
+    (S = 128: 48 KiB a step), not the two a concatenation of per-episode arrays needs.
+    Rows never written (a recording's final hold row, the uncorrected rows of an
+    assisted rollout) are pages never touched, so they cost no resident memory.
+    """
+    picks, robots = _pick_episodes(roots, camera, corrections)
     if len(robots) > 1:
         raise DemoFormatError(f"{', '.join(map(str, roots))}: field 'robot_type': datasets of "
                               f"several robots {sorted(robots)}; train one robot at a time")
+    frames = np.empty((sum(p.length for p in picks), image_size, image_size, 3), np.uint8)
+    states, actions, envs, commands, ends, instr = [], [], [], [], [], []
+    instructions: list[str] = []
+    tasks: list[str] = []
+    total = 0
+    for p in picks:
+        if max_episodes is not None and len(tasks) >= max_episodes:
+            break
+        s, a, c, e, f, ranges = _read_episode(p.root, p.info, p.index, p.length, camera,
+                                              image_size, p.corrections)
+        if p.text not in instructions:
+            instructions.append(p.text)
+        for lo, hi in ranges:
+            frames[total:total + hi - lo] = f[lo:hi]
+            total += hi - lo
+            states.append(s[lo:hi])
+            actions.append(a[lo:hi])
+            envs.append(e[lo:hi])
+            commands.append(c[lo:hi])
+            ends.append(np.full(hi - lo, total, np.int64))
+            instr.append(np.full(hi - lo, instructions.index(p.text), np.int64))
+            tasks.append(p.task)
     if not tasks:
         raise DemoFormatError(f"{', '.join(map(str, roots))}: field 'episodes': no usable "
                               "episode (successful and not interrupted)")
-    return DemoSet(frames=np.concatenate(frames), state=np.concatenate(states),
+    return DemoSet(frames=frames[:total], state=np.concatenate(states),
                    action=np.concatenate(actions), episode_end=np.concatenate(ends),
                    instruction=np.concatenate(instr), instructions=instructions, tasks=tasks,
                    env=np.concatenate(envs), robot=robots.pop(),
