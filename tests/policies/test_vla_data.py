@@ -141,6 +141,11 @@ def test_corrections_keep_only_intervention_runs(tmp_path: Path, demo_dir: Path)
     extra = slice(len(base), None)
     np.testing.assert_allclose(d.state[extra][:3, 0], [0.02, 0.03, 0.04], atol=1e-6)
     np.testing.assert_allclose(d.state[extra][3:, 0], [0.1, 0.11, 0.12, 0.13], atol=1e-6)
+    # the frames land in the single frame array beside their own rows (grey level 20 i)
+    grey = d.frames[extra].reshape(7, -1).mean(1)
+    np.testing.assert_allclose(grey, [40, 60, 80, 0, 20, 40, 60], atol=3)
+    np.testing.assert_allclose(d.frames[:len(base)].reshape(len(base), -1).mean(1),
+                               base.frames.reshape(len(base), -1).mean(1))
     # each run is its own episode: chunks never run past it
     idx, valid = d.chunk_indices(4)
     first = len(base)
