@@ -42,6 +42,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--no-bf16", action="store_true", help="train in fp32")
     t.add_argument("--tap-layer", type=int, default=None, help="trunk layer of the FeatureTap")
     t.add_argument("--max-episodes", type=int, default=None, help="use at most N episodes")
+    t.add_argument("--no-task-balance", action="store_true",
+                   help="sample steps uniformly (default: a task uniformly, then its step)")
     t.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     t.add_argument("--action-space", choices=("joint_delta", "tcp_delta"), default=None,
                    help="chunk targets: joint deltas or TCP motions (docs/policy.md)")
@@ -112,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
             torch.set_num_threads(args.threads)
         cfg = TrainConfig(minutes=args.minutes, max_steps=args.max_steps, batch=args.batch,
                           lr=args.lr, bf16=not args.no_bf16, seed=args.seed,
-                          max_episodes=args.max_episodes, model=_model_config(args))
+                          max_episodes=args.max_episodes, task_balance=not args.no_task_balance,
+                          model=_model_config(args))
         if args.flow_samples is not None:
             cfg = replace(cfg, flow_samples=args.flow_samples)
         if args.attention is not None:

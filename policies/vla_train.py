@@ -16,11 +16,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import torch
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from . import vla_checkpoint as ck
-from .vla_data import SCENE_KEY, load_demos
+from .vla_data import SCENE_KEY, DemoSet, load_demos
 from .vla_kinematics import TcpKinematics
 from .vla_model import VLAConfig, VLAModel
 from .vla_targets import Batcher, ChunkSpace, Normaliser
@@ -71,6 +72,10 @@ class TrainConfig:
     # its fused flash kernel, whose backward was 29 % of a step in a profile).
     # `bench/vla_train.py` measures both in one run (docs/benchmarks.md).
     attention: str = "math"
+    # Draw each sample's task uniformly, then a step of that task: with sampling uniform
+    # over steps the task with the fewest demo steps (the towel: 127 of 767 episodes in
+    # the 2026-12-14 run, 0/20 there) got the fewest updates though it is the hardest.
+    task_balance: bool = True
     model: VLAConfig = field(default_factory=VLAConfig)
 
     def __post_init__(self) -> None:
@@ -98,6 +103,33 @@ def _lr(step: int, cfg: TrainConfig, frac: float) -> float:
     warm = min(1.0, (step + 1) / max(1, cfg.warmup_steps))
     cos = 0.5 * (1.0 + math.cos(math.pi * min(max(frac, 0.0), 1.0)))
     return cfg.lr * warm * (cfg.final_lr_frac + (1.0 - cfg.final_lr_frac) * cos)
+
+
+class StepSampler:
+    """Draws batches of step indices of a `DemoSet`: uniformly over steps, or (balanced)
+    a task uniformly and then a step uniformly among that task's steps."""
+
+    def __init__(self, demos: DemoSet, *, balanced: bool) -> None:
+        ends = np.unique(demos.episode_end)  # one exclusive end per episode, in order
+        starts = np.concatenate([[0], ends[:-1]])
+        names = sorted(set(demos.tasks))
+        groups: list[list[npt.NDArray[np.int64]]] = [[] for _ in names]
+        for lo, hi, task in zip(starts, ends, demos.tasks, strict=True):
+            groups[names.index(task)].append(np.arange(lo, hi, dtype=np.int64))
+        self.tasks = names
+        self.groups = [np.concatenate(g) for g in groups]
+        self.balanced = balanced and len(names) > 1
+        self._n = len(demos)
+
+    def draw(self, rng: np.random.Generator, n: int) -> npt.NDArray[np.int64]:
+        if not self.balanced:
+            return rng.integers(0, self._n, size=n)
+        which = rng.integers(0, len(self.groups), size=n)
+        out = np.empty(n, np.int64)
+        for k, steps in enumerate(self.groups):
+            hit = which == k
+            out[hit] = steps[rng.integers(0, len(steps), size=int(hit.sum()))]
+        return out
 
 
 def _kinematics(mcfg: VLAConfig, robot: str) -> TcpKinematics | None:
@@ -140,6 +172,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
     batcher = Batcher(demos, norm, vocab, horizon=model.cfg.chunk, max_words=model.cfg.max_words,
                       shift=cfg.shift_px, space=space, aux_points=model.cfg.aux_points)
     rng = np.random.default_rng(cfg.seed + step0)
+    sampler = StepSampler(demos, balanced=cfg.task_balance)
     gen = torch.Generator().manual_seed(cfg.seed + step0)
     history = [*provenance.get("history", []), {"command": command, "from_step": step0}]
     provenance.update({"command": command, "history": history, "seed": cfg.seed,
@@ -148,7 +181,9 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "steps_in_demos": len(demos), "tasks": sorted(set(demos.tasks)),
                        "batch": cfg.batch, "lr": cfg.lr, "bf16": cfg.bf16,
                        "flow_samples": cfg.flow_samples, "aux_weight": cfg.aux_weight,
-                       "attention": cfg.attention})
+                       "attention": cfg.attention, "task_balance": sampler.balanced,
+                       "steps_per_task": {t: len(g) for t, g in
+                                          zip(sampler.tasks, sampler.groups, strict=True)}})
 
     def checkpoint(step: int, elapsed: float) -> None:
         provenance.update({"train_steps": step, "train_samples": samples0 + (step - step0)
@@ -171,7 +206,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
         job = bar.add_task("", total=total)
         while time.perf_counter() < deadline and (cfg.max_steps is None
                                                   or step - step0 < cfg.max_steps):
-            idx = rng.integers(0, len(demos), size=cfg.batch)
+            idx = sampler.draw(rng, cfg.batch)
             b = batcher.batch(idx, rng)
             now = time.perf_counter()
             frac = max((now - start) / (deadline - start) if cfg.minutes is not None else 0.0,

@@ -1,0 +1,36 @@
+"""The training step sampler: task-balanced draws against uniform ones."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vlaconf.policies.vla_data import DemoSet
+from vlaconf.policies.vla_train import StepSampler
+
+
+def demos(lengths: list[int], tasks: list[str]) -> DemoSet:
+    n = sum(lengths)
+    ends = np.concatenate([np.full(k, e) for k, e in zip(lengths, np.cumsum(lengths),
+                                                         strict=True)]).astype(np.int64)
+    return DemoSet(frames=np.zeros((n, 4, 4, 3), np.uint8), state=np.zeros((n, 8), np.float32),
+                   action=np.zeros((n, 8), np.float32), episode_end=ends,
+                   instruction=np.zeros(n, np.int64), instructions=["x"], tasks=tasks)
+
+
+def test_balanced_draws_give_the_smallest_task_its_share() -> None:
+    # cup: 2 episodes, 90 steps; towel: 1 episode, 10 steps, between them.
+    d = demos([40, 10, 50], ["cup_on_table", "fold_towel", "cup_on_table"])
+    towel = np.arange(40, 50)
+    rng = np.random.default_rng(0)
+    balanced = StepSampler(d, balanced=True).draw(rng, 20_000)
+    uniform = StepSampler(d, balanced=False).draw(rng, 20_000)
+    assert abs(np.isin(balanced, towel).mean() - 0.5) < 0.02
+    assert abs(np.isin(uniform, towel).mean() - 0.1) < 0.02
+    # Every step of every task is reachable, and nothing outside the set is drawn.
+    assert set(balanced.tolist()) == set(range(100))
+
+
+def test_one_task_is_never_balanced() -> None:
+    s = StepSampler(demos([30, 20], ["cup_on_table"] * 2), balanced=True)
+    assert not s.balanced and s.tasks == ["cup_on_table"]
+    assert [len(g) for g in s.groups] == [50]
