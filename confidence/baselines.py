@@ -66,7 +66,8 @@ class _Standardised:
     def _bank(self, data: FitData) -> F64:
         x = _stack(data.demos, _BANK, data.seed)
         self.mean, self.std = x.mean(0), np.maximum(x.std(0), 1e-6)
-        return (x - self.mean) / self.std
+        z: F64 = (x - self.mean) / self.std
+        return z
 
     def _z(self, episode: Episode) -> F64:
         return (episode.pooled().astype(np.float64) - self.mean) / self.std

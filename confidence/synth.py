@@ -126,7 +126,8 @@ def _episode(
     lang = np.repeat(task.language[None, :], length, axis=0)
 
     def noisy(x: np.ndarray) -> np.ndarray:
-        return (x + rng.normal(0, cfg.noise, x.shape)).astype(np.float32)
+        out: np.ndarray = (x + rng.normal(0, cfg.noise, x.shape)).astype(np.float32)
+        return out
 
     return {
         "uid": f"synth-{cfg.seed}-{idx}",

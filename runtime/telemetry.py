@@ -86,8 +86,9 @@ class RobotTelemetry:
         self._queue: queue.Queue[list[tuple[str, Payload]] | None] = queue.Queue(maxsize=queue_size)
         self._pubs: dict[str, Any] = {}
         self._check_unique(unique_timeout_s)
-        self._token = session.liveliness().declare_token(self.keys.topic("alive"))
-        self._status = session.declare_queryable(self.keys.topic("status"), self._on_status)
+        # Any, as `_pubs`: zenoh's stubs leave `undeclare` untyped on every declared object.
+        self._token: Any = session.liveliness().declare_token(self.keys.topic("alive"))
+        self._status: Any = session.declare_queryable(self.keys.topic("status"), self._on_status)
         for topic in (*TOPICS, "teleop/holder"):  # declared up front: routes exist before the first put
             self._publisher(topic)
         self._thread = threading.Thread(target=self._drain, name=f"telemetry-{robot}", daemon=True)
@@ -195,8 +196,10 @@ class RobotTelemetry:
                     self._queue.get_nowait()
         self._queue.put(None)
         self._thread.join(timeout=2.0)
-        for obj in (self._status, self._token, *self._pubs.values()):
-            obj.undeclare()
+        self._status.undeclare()
+        self._token.undeclare()
+        for pub in self._pubs.values():
+            pub.undeclare()
         self._pubs.clear()
 
 

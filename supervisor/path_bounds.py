@@ -42,7 +42,9 @@ def _homogeneous(m: Any) -> FloatArray:
 
 def _corners(half: FloatArray) -> FloatArray:
     """(8, 3) corners of the box [-half, half]."""
-    return np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * half
+    corners: FloatArray = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1)
+                                    for z in (-1, 1)], np.float64) * half
+    return corners
 
 
 def _shape_points(shape: Any) -> FloatArray:
