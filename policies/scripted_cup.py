@@ -213,4 +213,12 @@ class ScriptedCupExpert:
             if ratio <= 1.0:
                 return q, s_next
             s_next = s + (s_next - s) * 0.95 / ratio
-        return q_prev, s  # no admissible progress this row: stay (the next chunk re-plans)
+        # Even the shortened step needs more joint motion than a row allows: the IK is also
+        # turning the hand back to pointing down and moving the elbow in the null space, from
+        # a start the arm's tracking error left off that posture, and neither shrinks with the
+        # step. Staying here would plan the same chunk from the same start forever (the arm
+        # stalled mid-reach on the HIL server); take the largest admissible joint step towards
+        # the solution instead, so each row closes part of the gap.
+        q = q_prev + (q - q_prev) * (0.95 / ratio)
+        along = float(np.dot(self._ik.fk(q)[0] - start, direction))
+        return q, float(np.clip(along, s, s_next))

@@ -140,6 +140,30 @@ def test_chunks_inside_scaled_velocity_limits(
     assert worst <= 1.0, worst
 
 
+@pytest.mark.parametrize("joint", [1, 3, 5])
+def test_reach_from_a_tilted_hand_makes_progress(rig: Rig, robot: RobotDescription,
+                                                 joint: int) -> None:
+    """A start 0.05 rad off home in a pitch joint tilts the hand off pointing down: every
+    row's IK must turn it back, more joint motion than one row allows at any step length.
+    The chunk still moves towards the cup inside the per-row speeds (it used to hold the
+    start in every row, so the arm stalled mid-reach for good)."""
+    q = robot.home.astype(np.float64).copy()
+    q[joint] += 0.05
+    cup = np.array([0.419, 0.109, 0.045])
+    obs = Observation(q=q, dq=np.zeros(7), gripper_width=0.08, gripper_command=0.0,
+                      instruction="", step=0, timestamp=0.0, sim_state={"cup_pos": cup},
+                      commanded_q=q)
+    pol = rig.expert()
+    rows = pol.infer(obs).actions
+    assert pol.phase == "reach"
+    per_step = robot.limits.scaled(robot.dynamics_factor).dq_max * CONTROL_DT
+    assert np.all(np.abs(np.diff(rows[:, :7], axis=0)) <= per_step)
+    ik = PoseIK(rig.pin_model, robot.tcp_frame, rest=robot.home)
+    (start, _), (end, _) = ik.fk(rows[0, :7]), ik.fk(rows[-1, :7])
+    above = np.array([cup[0], cup[1], pol.config.approach_height + 0.55 * task_height(rig)])
+    assert np.linalg.norm(above - end) < np.linalg.norm(above - start) - 0.05
+
+
 @pytest.fixture(scope="module")
 def ik(robot: RobotDescription) -> PoseIK:
     return PoseIK(robot.build_pinocchio(), robot.tcp_frame, rest=robot.home)
