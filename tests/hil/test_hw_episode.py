@@ -15,9 +15,11 @@ from collections.abc import Iterator
 
 import pytest
 
-from vlaconf.drivers.description import load_robot
+from vlaconf.drivers.description import RobotDescription, load_robot
+from vlaconf.policies.base import Observation, Policy, PolicyOutput
+from vlaconf.policies.ik import PoseIK
 from vlaconf.runtime.config import load_loop_config
-from vlaconf.runtime.episode import EpisodeSpec
+from vlaconf.runtime.episode import Command, EpisodeResult, EpisodeSpec
 from vlaconf.runtime.hw_stack import HilEnvironment, build_hw_policy, build_hw_stack
 from vlaconf.runtime.loop import ControlLoop
 from vlaconf.sim.task_config import load_task
@@ -29,6 +31,34 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+class ChunkTrace:
+    """Loop hook: one line per chunk (step, expert phase, TCP, cup, hand, joints), for a failure's
+    message; changes no command."""
+
+    def __init__(self, robot: RobotDescription, policy: Policy):
+        self._fk = PoseIK(robot.build_pinocchio(), robot.tcp_frame, rest=robot.home).fk
+        self._policy = policy
+        self.lines: list[str] = []
+
+    def on_episode_start(self, spec: EpisodeSpec) -> None:
+        self.lines.clear()
+
+    def on_chunk(self, output: PolicyOutput, obs: Observation) -> None:
+        tcp = self._fk(obs.q)[0]
+        cup = obs.sim_state.get("cup_pos")
+        gap = None if obs.commanded_q is None else round(float(abs(obs.commanded_q - obs.q).max()), 3)
+        self.lines.append(
+            f"step {obs.step:3d} {getattr(self._policy, 'phase', '?'):8s} tcp {tcp.round(3).tolist()} "
+            f"cup {None if cup is None else cup.round(3).tolist()} hand {obs.gripper_width:.4f}/"
+            f"{obs.gripper_command:.1f} gap {gap} q {obs.q.round(3).tolist()}")
+
+    def on_step(self, obs: Observation, proposed: Command) -> Command:
+        return proposed
+
+    def on_episode_end(self, result: EpisodeResult) -> None:
+        pass
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +88,9 @@ def test_scripted_episode_over_libfranka_and_zenoh(hil_server: tuple[str, str]) 
     stack = build_hw_stack(robot, task, loop_cfg, robot_ip=host, hil=True, zenoh_connect=[endpoint])
     assert isinstance(stack.env, HilEnvironment)
     policy = build_hw_policy("scripted", robot, task)
+    trace = ChunkTrace(robot, policy)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
-                       clock=stack.clock, env=stack.env, config=loop_cfg)
+                       clock=stack.clock, env=stack.env, config=loop_cfg, hooks=[trace])
     spec = EpisodeSpec(index=0, seed=3, task=task.name, instruction=task.instruction,
                        start_pose=robot.home, time_limit_s=30.0)
     t0 = time.perf_counter()
@@ -79,7 +110,8 @@ def test_scripted_episode_over_libfranka_and_zenoh(hil_server: tuple[str, str]) 
     print(f"episode: {result.reason} steps {result.steps} wall {wall:.1f}s sent {stack.arm.commands_sent} "
           f"loop p99 {s['overhead_p99_ms']:.2f}ms starved {s['starved_cycles']:.0f} "
           f"stale {result.stats.stale_frames} frames {frames} trips {result.watchdog_trips}")
-    assert result.reason == "success", result.reason
+    # The phase trace (each chunk's observation) goes with a failure, to read its stage off.
+    assert result.reason == "success", "\n".join([result.reason, *trace.lines[-15:]])
     assert result.success is True and stack.arm.fault is None
     assert result.watchdog_trips == 0
     assert frames[0] > 10
