@@ -66,3 +66,21 @@ class PoseIK:
             dq += 0.05 * null @ (self.rest - q)
             q = np.clip(q + dq, self.q_min, self.q_max)
         raise IKError(f"IK did not converge to {np.round(pos, 4).tolist()} (residual {err.round(4)})")
+
+    def step(self, q: FloatArray, pos: FloatArray, rot: FloatArray, max_dq: FloatArray) -> FloatArray:
+        """One damped least-squares step from `q` towards the pose (world frame, m), scaled
+        so that no joint moves more than `max_dq` [rad]: a local move that closes part of
+        the position and orientation error and never lands on another IK branch."""
+        target = pin.SE3(rot, np.asarray(pos, dtype=np.float64))
+        pin.framesForwardKinematics(self.model, self.data, q)
+        current = self.data.oMf[self.frame_id]
+        err = np.concatenate([target.translation - current.translation,
+                              pin.log3(target.rotation @ current.rotation.T)])
+        jac = pin.computeFrameJacobian(self.model, self.data, q, self.frame_id,
+                                       pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        dq = jac.T @ np.linalg.solve(jac @ jac.T + self.damping * np.eye(6), err)
+        ratio = float(np.max(np.abs(dq) / max_dq))
+        if ratio > 1.0:
+            dq = dq / ratio
+        out: FloatArray = np.clip(q + dq, self.q_min, self.q_max)
+        return out

@@ -31,3 +31,23 @@ def plan_start(obs: Observation, last_plan: tuple[int, FloatArray] | None) -> Fl
         if 0 <= i < len(rows) and np.max(np.abs(rows[i, :7] - measured)) < MAX_START_GAP:
             return np.array(rows[i, :7], dtype=np.float64)
     return np.array(measured, dtype=np.float64)
+
+
+# Tracking gap [rad] (largest joint, commanded minus measured) up to which a plan runs at
+# full speed, and at which it has slowed to SLOW_FLOOR of it. franky-sim's servo lags up to
+# about 0.09 rad on a fast move; an arm slower than the plan assumes (a simulator running
+# below real time, a heavy payload) falls further behind every chunk, and past
+# MAX_START_GAP the plan restarts from a measured posture off its path.
+FULL_SPEED_GAP = 0.10
+SLOW_GAP = 0.17
+SLOW_FLOOR = 0.2
+
+
+def speed_scale(obs: Observation) -> float:
+    """Factor in [SLOW_FLOOR, 1] for a new chunk's speed: 1 while the arm keeps up with the
+    commanded state, falling linearly as the gap grows from FULL_SPEED_GAP to SLOW_GAP."""
+    if obs.commanded_q is None:
+        return 1.0
+    gap = float(np.max(np.abs(obs.commanded_q - obs.q)))
+    frac = (gap - FULL_SPEED_GAP) / (SLOW_GAP - FULL_SPEED_GAP)
+    return float(np.clip(1.0 - frac * (1.0 - SLOW_FLOOR), SLOW_FLOOR, 1.0))

@@ -20,7 +20,7 @@ import numpy as np
 
 from vlaconf.policies.base import Observation, PolicyMetadata, PolicyOutput
 from vlaconf.policies.ik import FloatArray, PoseIK
-from vlaconf.policies.motion import plan_start
+from vlaconf.policies.motion import plan_start, speed_scale
 from vlaconf.sim.task_config import CupOnTableConfig
 from vlaconf.sim.world import SimWorld
 
@@ -88,7 +88,7 @@ class ScriptedCupExpert:
         speed = float(np.linalg.norm(v_now))
         self._hold_at = start + v_now * speed / (2.0 * self.config.accel)
         waypoint, closure = self._decide(obs, tcp, cup)
-        rows = self._plan(q_start, waypoint, closure, v_now)
+        rows = self._plan(q_start, waypoint, closure, v_now, speed_scale(obs))
         self._last_plan = (obs.step, rows)
         return PolicyOutput(actions=rows)
 
@@ -173,8 +173,9 @@ class ScriptedCupExpert:
         return (b - a) * self.config.control_hz
 
     def _plan(self, q: FloatArray, waypoint: FloatArray, closure: float,
-              v_now: FloatArray) -> FloatArray:
-        """Rows along the straight TCP line from the start (row 0) towards `waypoint`.
+              v_now: FloatArray, scale: float = 1.0) -> FloatArray:
+        """Rows along the straight TCP line from the start (row 0) towards `waypoint`, at
+        `scale` of the TCP and joint speeds (below 1 while the arm lags, `speed_scale`).
 
         The TCP speed follows a trapezoid: from the speed already commanded along this
         direction, up by `accel` per second to `speed`, and down so it arrives at rest.
@@ -194,19 +195,19 @@ class ScriptedCupExpert:
         q_prev, s = q, 0.0
         for i in range(1, c.chunk):
             brake = float(np.sqrt(2.0 * c.accel * max(0.0, dist - s)))
-            v = min(c.speed, v + c.accel * dt, brake)
-            q_prev, s_new = self._advance(q_prev, tcp, direction, s, min(dist, s + v * dt))
+            v = min(c.speed * scale, v + c.accel * dt, brake)
+            q_prev, s_new = self._advance(q_prev, tcp, direction, s, min(dist, s + v * dt), scale)
             v = (s_new - s) / dt  # what the joint limits allowed
             s = s_new
             rows[i, :7] = q_prev
         return rows
 
     def _advance(self, q_prev: FloatArray, start: FloatArray, direction: FloatArray, s: float,
-                 s_next: float) -> tuple[FloatArray, float]:
+                 s_next: float, scale: float = 1.0) -> tuple[FloatArray, float]:
         """One row further along the line: from arc length `s` towards `s_next` [m], shortened
         where the joints would exceed the speeds the driver delivers (near singular postures
         a Cartesian step costs more joint motion), so the chunk is what the arm can follow."""
-        per_row = self._dq_max / self.config.control_hz
+        per_row = self._dq_max * scale / self.config.control_hz
         for _ in range(4):
             q = self._ik.solve(q_prev, start + s_next * direction, self._down)
             ratio = float(np.max(np.abs(q - q_prev) / per_row))
@@ -215,10 +216,11 @@ class ScriptedCupExpert:
             s_next = s + (s_next - s) * 0.95 / ratio
         # Even the shortened step needs more joint motion than a row allows: the IK is also
         # turning the hand back to pointing down and moving the elbow in the null space, from
-        # a start the arm's tracking error left off that posture, and neither shrinks with the
-        # step. Staying here would plan the same chunk from the same start forever (the arm
-        # stalled mid-reach on the HIL server); take the largest admissible joint step towards
-        # the solution instead, so each row closes part of the gap.
-        q = q_prev + (q - q_prev) * (0.95 / ratio)
+        # a start the arm's tracking error left off that posture (or it found another branch),
+        # and neither shrinks with the step. Holding the start would plan the same chunk from
+        # the same start forever (the arm stalled mid-reach on the HIL server); walking towards
+        # the far solution would swing the arm off the line. One local least-squares step
+        # towards the line's point, inside the row's joint speeds, closes part of the gap.
+        q = self._ik.step(q_prev, start + s_next * direction, self._down, 0.95 * per_row)
         along = float(np.dot(self._ik.fk(q)[0] - start, direction))
         return q, float(np.clip(along, s, s_next))

@@ -15,6 +15,7 @@ from vlaconf.drivers.mujoco_arm import MujocoArm
 from vlaconf.drivers.mujoco_gripper import MujocoGripper
 from vlaconf.policies.base import Observation, Policy
 from vlaconf.policies.ik import IKError, PoseIK
+from vlaconf.policies.motion import speed_scale
 from vlaconf.policies.scripted_cup import ScriptedCupExpert
 from vlaconf.sim.task_config import load_task
 from vlaconf.sim.world import SimWorld
@@ -250,3 +251,31 @@ def task_height(rig: Rig) -> float:
 def test_expert_succeeds_across_seeds(rig: Rig, seed: int) -> None:
     rig.world.reset(seed)
     assert rig.run(rig.expert()) is not None
+
+
+def test_a_lagging_arm_slows_the_next_chunk(rig: Rig, robot: RobotDescription) -> None:
+    """The commanded state 0.15 rad ahead of the measured one (an arm slower than the plan,
+    as franky-sim below real time): the reach chunk covers less ground than when the arm
+    keeps up, so the gap stops growing before plans restart from the measured posture."""
+    cup = np.array([0.419, 0.109, 0.045])
+    ik = PoseIK(rig.pin_model, robot.tcp_frame, rest=robot.home)
+    q = robot.home.astype(np.float64).copy()
+
+    def travel(measured: np.ndarray) -> float:
+        obs = Observation(q=measured, dq=np.zeros(7), gripper_width=0.08, gripper_command=0.0,
+                          instruction="", step=0, timestamp=0.0, sim_state={"cup_pos": cup},
+                          commanded_q=q)
+        rows = rig.expert().infer(obs).actions
+        return float(np.linalg.norm(ik.fk(rows[-1, :7])[0] - ik.fk(rows[0, :7])[0]))
+
+    lagging = q.copy()
+    lagging[5] -= 0.15
+    assert travel(lagging) < 0.7 * travel(q)
+    assert speed_scale(dataclasses.replace(_obs_at(q), commanded_q=q)) == 1.0
+    assert speed_scale(dataclasses.replace(_obs_at(lagging), commanded_q=q)) < 0.5
+    assert speed_scale(_obs_at(q)) == 1.0  # nothing commanded yet
+
+
+def _obs_at(q: np.ndarray) -> Observation:
+    return Observation(q=q, dq=np.zeros(7), gripper_width=0.08, gripper_command=0.0,
+                       instruction="", step=0, timestamp=0.0)
