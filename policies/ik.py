@@ -44,23 +44,28 @@ class PoseIK:
         pose = self.data.oMf[self.frame_id]
         return pose.translation.copy(), pose.rotation.copy()
 
+    def _error(self, q: FloatArray, target: Any) -> FloatArray:
+        """Pose error at `q` in the world-aligned frame at the TCP: [position; rotation]."""
+        pin.framesForwardKinematics(self.model, self.data, q)
+        current = self.data.oMf[self.frame_id]
+        err: FloatArray = np.concatenate([target.translation - current.translation,
+                                          pin.log3(target.rotation @ current.rotation.T)])
+        return err
+
+    def _jacobian(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The TCP Jacobian (world-aligned) and its damped J J^T."""
+        jac: FloatArray = pin.computeFrameJacobian(self.model, self.data, q, self.frame_id,
+                                                   pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        return jac, jac @ jac.T + self.damping * np.eye(6)
+
     def solve(self, q0: FloatArray, pos: FloatArray, rot: FloatArray) -> FloatArray:
         target = pin.SE3(rot, np.asarray(pos, dtype=np.float64))
         q = np.clip(np.asarray(q0, dtype=np.float64), self.q_min, self.q_max)
-        eye = np.eye(6)
         for _ in range(self.max_iters):
-            pin.framesForwardKinematics(self.model, self.data, q)
-            current = self.data.oMf[self.frame_id]
-            # Error in the world-aligned frame at the TCP: [position; rotation].
-            err = np.concatenate([
-                target.translation - current.translation,
-                pin.log3(target.rotation @ current.rotation.T),
-            ])
+            err = self._error(q, target)
             if np.linalg.norm(err[:3]) < self.tol_pos and np.linalg.norm(err[3:]) < self.tol_rot:
                 return q
-            jac = pin.computeFrameJacobian(self.model, self.data, q, self.frame_id,
-                                           pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-            jjt = jac @ jac.T + self.damping * eye
+            jac, jjt = self._jacobian(q)
             dq = jac.T @ np.linalg.solve(jjt, err)
             null = np.eye(q.size) - jac.T @ np.linalg.solve(jjt, jac)
             dq += 0.05 * null @ (self.rest - q)
@@ -71,14 +76,9 @@ class PoseIK:
         """One damped least-squares step from `q` towards the pose (world frame, m), scaled
         so that no joint moves more than `max_dq` [rad]: a local move that closes part of
         the position and orientation error and never lands on another IK branch."""
-        target = pin.SE3(rot, np.asarray(pos, dtype=np.float64))
-        pin.framesForwardKinematics(self.model, self.data, q)
-        current = self.data.oMf[self.frame_id]
-        err = np.concatenate([target.translation - current.translation,
-                              pin.log3(target.rotation @ current.rotation.T)])
-        jac = pin.computeFrameJacobian(self.model, self.data, q, self.frame_id,
-                                       pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-        dq = jac.T @ np.linalg.solve(jac @ jac.T + self.damping * np.eye(6), err)
+        err = self._error(q, pin.SE3(rot, np.asarray(pos, dtype=np.float64)))
+        jac, jjt = self._jacobian(q)
+        dq = jac.T @ np.linalg.solve(jjt, err)
         ratio = float(np.max(np.abs(dq) / max_dq))
         if ratio > 1.0:
             dq = dq / ratio

@@ -202,6 +202,27 @@ def test_ik_unreachable_raises(ik: PoseIK, robot: RobotDescription) -> None:
         ik.solve(robot.home, np.array([2.0, 0.0, 0.5]), down)
 
 
+def test_ik_step_is_local_and_inside_its_joint_bound(ik: PoseIK, robot: RobotDescription) -> None:
+    """`PoseIK.step`: one bounded least-squares step closes part of a pose error (8 cm and
+    a 0.2 rad tilt), no joint moving more than `max_dq`; repeated, it converges."""
+    home = robot.home.astype(np.float64)
+    pos, down = ik.fk(home)
+    goal = pos + np.array([0.05, 0.04, -0.05])
+    tilted = home.copy()
+    tilted[5] += 0.2
+    max_dq = np.full(7, 0.02)
+    q = tilted
+    errors = []
+    for _ in range(60):
+        nxt = ik.step(q, goal, down, max_dq)
+        assert np.all(np.abs(nxt - q) <= max_dq + 1e-12)
+        q = nxt
+        p, r = ik.fk(q)
+        errors.append(np.linalg.norm(goal - p) + np.linalg.norm(r - down))
+    assert errors[0] < np.linalg.norm(goal - ik.fk(tilted)[0]) + np.linalg.norm(ik.fk(tilted)[1] - down)
+    assert errors[-1] < 0.002
+
+
 def test_ik_fk_matches_simulator_tcp(rig: Rig, ik: PoseIK) -> None:
     rig.world.reset(0)
     q = np.asarray(asyncio.run(rig.arm.state()).q)
