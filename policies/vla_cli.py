@@ -53,6 +53,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="task key points the keypoints learn to locate (auxiliary loss, 0-4)")
     t.add_argument("--keypoint-image", type=int, choices=(0, 128), default=None,
                    help="input size [px] of a separate keypoint stem (0 = off)")
+    t.add_argument("--keypoint-dilations", type=int, nargs="+", default=None,
+                   help="dilations of the keypoint stem's 3x3 convs (default 1; docs/policy.md)")
     t.add_argument("--aux-in-context", action="store_true",
                    help="give the head the predicted key points and the raw proprio")
     t.add_argument("--flow-samples", type=int, default=None,
@@ -84,6 +86,8 @@ def _model_config(args: argparse.Namespace) -> VLAConfig:
         kw["aux_in_context"] = True
     if args.keypoint_image is not None:
         kw["keypoint_image"] = args.keypoint_image
+    if args.keypoint_dilations is not None:
+        kw["keypoint_dilations"] = tuple(args.keypoint_dilations)
     if args.image_size == 128:
         kw.update(image_size=128, patch=16, stem_channels=(32, 64, 64))
     elif args.image_size == 64:

@@ -71,6 +71,12 @@ class VLAConfig:
     # block at image_size). At 128 px the stride-2 keypoint map is 64 x 64 cells, 3 cm of
     # table each instead of 6 cm at 64 px; the token stem then sees the input 2x2-averaged.
     keypoint_image: int = 128
+    # Dilations of the keypoint stem's 3 x 3 convs after its stride-2 block, 16 channels each
+    # at 64 x 64 cells. (1,): an 8 px receptive field at 128 px, enough for a coloured cup
+    # blob but not for a towel's corner or the knob on a lid, which need the shape around
+    # them (a 2026-12-21 multi-task checkpoint placed them 2-8 cm off on in-distribution
+    # frames); (1, 2, 4): 32 px, about a quarter of the image.
+    keypoint_dilations: tuple[int, ...] = (1,)
     # The head's context also gets the predicted key points and the normalised proprio
     # as they are: the experts move the TCP towards an object, a difference of the two
     # that an MLP forms from raw coordinates far more easily than from 32 embedded
@@ -81,6 +87,10 @@ class VLAConfig:
     def __post_init__(self) -> None:
         if self.aux_in_context and not self.aux_points:
             raise ValueError("aux_in_context needs aux_points > 0")
+        object.__setattr__(self, "keypoint_dilations", tuple(self.keypoint_dilations))  # JSON: a list
+        if not self.keypoint_dilations or any(d < 1 for d in self.keypoint_dilations):
+            raise ValueError(f"keypoint_dilations must be one or more positive integers, "
+                             f"got {self.keypoint_dilations}")
         if self.keypoint_image and (self.keypoint_image % self.image_size or not self.keypoints):
             raise ValueError(f"keypoint_image {self.keypoint_image} must be a multiple of "
                              f"image_size {self.image_size}, with keypoints > 0")
@@ -122,6 +132,7 @@ class VLAConfig:
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         d["stem_channels"] = list(self.stem_channels)
+        d["keypoint_dilations"] = list(self.keypoint_dilations)
         return d
 
     @classmethod
@@ -132,8 +143,9 @@ class VLAConfig:
             raise ValueError(f"unknown model field {unknown[0]!r}")
         # Fields added with v3 whose defaults changed: a header without them is a v2 model.
         kw = {"action_space": "joint_delta", "aux_points": 0, "keypoint_image": 0, **d}
-        if "stem_channels" in kw:
-            kw["stem_channels"] = tuple(kw["stem_channels"])
+        for key in ("stem_channels", "keypoint_dilations"):
+            if key in kw:
+                kw[key] = tuple(kw[key])
         return cls(**kw)
 
 
@@ -159,6 +171,11 @@ def _time_embedding(t: Tensor, dim: int) -> Tensor:
     return torch.cat([ang.sin(), ang.cos()], dim=-1)
 
 
+def _dilated(ch: int, dilation: int) -> list[nn.Module]:
+    """A 3 x 3 conv keeping the map's size, then GroupNorm and GELU."""
+    return [nn.Conv2d(ch, ch, 3, padding=dilation, dilation=dilation), nn.GroupNorm(4, ch), nn.GELU()]
+
+
 class VLAModel(nn.Module):
     """Trunk + flow-matching head. Inputs are already normalised (see `vla_data`)."""
 
@@ -178,8 +195,8 @@ class VLAModel(nn.Module):
         k = cfg.keypoints
         # Narrow (16 channels): at 64 x 64 cells a 3 x 3 conv of 32 channels cost half the
         # training rate; 16 costs about a fifth.
-        self.keypoint_stem = (nn.Sequential(*block(3, 16), nn.Conv2d(16, 16, 3, padding=1),
-                                            nn.GroupNorm(4, 16), nn.GELU())
+        self.keypoint_stem = (nn.Sequential(*block(3, 16), *(m for dil in cfg.keypoint_dilations
+                                                            for m in _dilated(16, dil)))
                               if cfg.keypoint_image else None)
         kp_in = 16 if cfg.keypoint_image else chans[0]
         self.keypoint_maps = nn.Conv2d(kp_in, k, 1) if k else None

@@ -175,3 +175,23 @@ def test_the_math_attention_backend_computes_the_same_loss_and_gradients() -> No
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
     with pytest.raises(ValueError, match="attention"):
         TrainConfig(attention="flash")
+
+
+def test_keypoint_dilations_widen_the_keypoint_stem_and_round_trip() -> None:
+    base = {**TINY.to_json(), "stem_channels": (8, 16), "keypoint_image": 32, "keypoints": 4}
+    plain, wide = VLAConfig(**base), VLAConfig(**{**base, "keypoint_dilations": (1, 2, 4)})
+    assert plain.keypoint_dilations == (1,)  # the default: the stem every checkpoint so far has
+    convs = [m for m in VLAModel(wide).keypoint_stem.modules()  # type: ignore[union-attr]
+             if isinstance(m, torch.nn.Conv2d) and m.kernel_size == (3, 3)]
+    assert [c.dilation for c in convs] == [(1, 1), (2, 2), (4, 4)]
+    assert VLAConfig.from_json(wide.to_json()) == wide
+    header = wide.to_json()
+    del header["keypoint_dilations"]  # a header written before the option
+    assert VLAConfig.from_json(header).keypoint_dilations == (1,)
+    inp = _inputs(2, wide)
+    inp["image"] = torch.rand(2, 3, 32, 32)
+    out = VLAModel(wide).eval().trunk(**inp)
+    assert out.keypoint_xy is not None and out.keypoint_xy.shape == (2, 8)
+    for bad in [(), (0,), (1, -2)]:
+        with pytest.raises(ValueError, match="keypoint_dilations"):
+            VLAConfig(**{**base, "keypoint_dilations": bad})

@@ -1,0 +1,86 @@
+"""Built-in VLA: how far its auxiliary head places each task's key points, on recorded frames.
+
+    python bench/vla_localise.py --checkpoint CKPT --demos DIR [DIR ...] [--every 4]
+
+The auxiliary head regresses the task key points (`sim/key_points.py`: cup; duck, knob,
+pot; the towel's four corners) from the keypoint coordinates. It is trained with the
+policy, so its error on held-out demo frames says whether the visual stem can place what
+the chunks must reach, without running an episode. Prints, per task and key point,
+`localise_<task>_<point>_cm=<median |error| [cm]>` (3-D Euclidean, world frame) over every
+`--every`-th frame of the demos, and `localise_<task>_cm=` the median over the task's points.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vlaconf.policies.vla_checkpoint import load
+from vlaconf.policies.vla_data import load_demos
+from vlaconf.policies.vla_targets import Batcher, ChunkSpace
+from vlaconf.policies.vla_train import _kinematics
+
+POINTS = {"cup_on_table": ["cup"], "duck_into_cooker": ["duck", "knob", "pot"],
+          "fold_towel": ["corner00", "corner0n", "cornern0", "cornernn"]}
+
+
+def step_tasks(episode_end: np.ndarray, tasks: list[str]) -> np.ndarray:
+    """(N,) task name of each step, from the episodes' exclusive end indices."""
+    ends = np.unique(episode_end)
+    return np.asarray(tasks, dtype=object)[np.searchsorted(ends, episode_end)]
+
+
+@torch.inference_mode()
+def predicted_points(ckpt_path: Path, demo_dirs: list[Path], every: int,
+                     batch: int = 128) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(M, P, 3) predicted and (M, P, 3) recorded key points [m], (M,) task per frame."""
+    ck = load(ckpt_path)
+    model, cfg = ck.model.eval(), ck.model.cfg
+    if not cfg.aux_points:
+        raise SystemExit(f"{ckpt_path}: the model has no auxiliary key-point head (aux_points 0)")
+    demos = load_demos(demo_dirs, cfg.input_size)
+    space = ChunkSpace(demos, cfg.chunk, _kinematics(cfg, demos.robot))
+    batcher = Batcher(demos, ck.norm, ck.vocab, horizon=cfg.chunk, max_words=cfg.max_words,
+                      shift=0, space=space, aux_points=cfg.aux_points)
+    idx = np.arange(0, len(demos), every)
+    k = 3 * cfg.aux_points
+    assert ck.norm.env_mean is not None and ck.norm.env_std is not None
+    preds = []
+    for lo in range(0, len(idx), batch):
+        b = batcher.batch(idx[lo: lo + batch], None)
+        out = model.trunk(b["image"], b["words"], b["word_mask"], b["state"])
+        assert out.key_points is not None
+        preds.append(out.key_points.float().numpy() * ck.norm.env_std[:k] + ck.norm.env_mean[:k])
+    assert demos.env is not None
+    truth = demos.env[idx, :k].reshape(len(idx), -1, 3)
+    tasks = step_tasks(demos.episode_end, demos.tasks)[idx]
+    return np.concatenate(preds).reshape(len(idx), -1, 3), truth, tasks
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--demos", type=Path, nargs="+", required=True, help="held-out demo datasets")
+    p.add_argument("--every", type=int, default=4, help="use every N-th frame")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    pred, truth, tasks = predicted_points(args.checkpoint, args.demos, args.every)
+    print(f"# {args.checkpoint}: {len(tasks)} frames of {', '.join(map(str, args.demos))}")
+    for task in sorted(set(tasks)):
+        rows = tasks == task
+        medians = []
+        for j, name in enumerate(POINTS.get(task, [])):
+            err = np.linalg.norm(pred[rows, j] - truth[rows, j], axis=1)
+            err = err[np.isfinite(err)]
+            if len(err):
+                medians.append(float(np.median(err)) * 100)
+                print(f"localise_{task}_{name}_cm={medians[-1]:.2f}")
+        if medians:
+            print(f"localise_{task}_cm={float(np.median(medians)):.2f}")
+
+
+if __name__ == "__main__":
+    main()
