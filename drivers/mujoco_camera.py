@@ -46,7 +46,7 @@ from vlaconf.sim.l515_model import (
     resize_rgb,
     to_z16,
 )
-from vlaconf.sim.scene import ROBOT_COLLISION_GROUP, ROBOT_VISUAL_GROUP
+from vlaconf.sim.scene import ROBOT_COLLISION_GROUP, ROBOT_VISUAL_GROUP, pose_for_render
 from vlaconf.sim.world import SimWorld
 
 __all__ = ["DEPTH_SCALE", "MIN_RANGE", "MujocoCamera", "to_z16"]
@@ -195,8 +195,7 @@ class MujocoCamera:
         assert self._renderer is not None
         m, d = self._world.model, self._shadow
         d.qpos[:], d.qvel[:], d.time = slot.qpos, slot.qvel, slot.time
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_camlight(m, d)
+        pose_for_render(m, d)
         self._renderer.update_scene(d, self._camera, scene_option=self._option)
         w, h = self._out
         rgb = resize_rgb(self._renderer.render(), w, h)

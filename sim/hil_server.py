@@ -25,7 +25,7 @@ surface the cup rests on, as there.
 
 Rendering reads a shadow `MjData`: a post-step callback copies `qpos` under a
 lock (about 1 us), the render thread (niced, so physics keeps 1.00x real time)
-runs `mj_kinematics` + `mj_camlight` on its copy; rendering the live data would
+runs `scene.pose_for_render` (kinematics, flex vertices, cameras) on its copy; rendering the live data would
 see torn states (franky-sim takes no lock around `mj_step`). Shadows, MSAA and
 reflections are off (5-20x cheaper on llvmpipe).
 """
@@ -60,7 +60,7 @@ from vlaconf.sim.hil_protocol import (
     zenoh_config,
 )
 from vlaconf.sim.l515_model import to_z16
-from vlaconf.sim.scene import look_at_xyaxes
+from vlaconf.sim.scene import look_at_xyaxes, pose_for_render
 from vlaconf.sim.scene_handles import SceneHandles
 from vlaconf.sim.task_base import Task
 from vlaconf.sim.task_config import BaseTaskConfig
@@ -368,8 +368,7 @@ class HilServer:
                     shadow.qpos[:] = self._shadow_qpos
                     shadow.time = self._shadow_time
                 wall = time.time()
-                mujoco.mj_kinematics(m, shadow)
-                mujoco.mj_camlight(m, shadow)
+                pose_for_render(m, shadow)
                 rgb_r.update_scene(shadow, SCENE_CAMERA)
                 rgb = rgb_r.render()
                 depth = None

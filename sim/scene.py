@@ -37,6 +37,17 @@ SCENE_CAMERA = "scene"
 WRIST_CAMERA = "wrist"
 
 
+def pose_for_render(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """Compute what a renderer reads from a `data` whose qpos was copied in: body poses
+    (`mj_kinematics`), flex vertex positions (`mj_flex`: a flex such as the towel is drawn
+    from `flexvert_xpos`, which `mj_kinematics` leaves untouched, so without it the towel
+    was invisible in every camera frame before 2026-12-21) and camera and light poses."""
+    mujoco.mj_kinematics(model, data)
+    if model.nflex:
+        mujoco.mj_flex(model, data)
+    mujoco.mj_camlight(model, data)
+
+
 def look_at_xyaxes(pos: list[float], lookat: list[float]) -> list[float]:
     """MuJoCo `xyaxes` for a camera at `pos` looking at `lookat`, image up towards +z."""
     forward = np.asarray(lookat, dtype=float) - np.asarray(pos, dtype=float)

@@ -186,3 +186,26 @@ def test_camera_module_imported_first_can_render() -> None:
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_a_flex_towel_is_in_the_frame() -> None:
+    """The towel is a flex, drawn from `flexvert_xpos`; the camera renders a copy of the state
+    on which `mj_kinematics` alone leaves those at the origin: before the fix no frame of
+    fold_towel showed the towel (every recorded towel demo before 2026-12-21)."""
+    task = load_task("fold_towel")
+    world = SimWorld(load_robot("fr3").sim_asset(), task)
+    world.reset(3)
+    s = task.cameras.scene
+    cam = MujocoCamera(world, SCENE_CAMERA, width=s.render_width, height=s.render_height,
+                       fps=s.fps, depth=True, realtime=False)
+    try:
+        shown = latest(cam, 1.0)
+        flex = 0
+        world.reset(3)  # the same state (the reset sets the towel's colour) ...
+        world.model.flex_rgba[flex, 3] = 0.0  # ... with the towel not drawn
+        hidden = latest(cam, 1.0)
+        world.reset(3)
+    finally:
+        cam.stop()
+    changed = np.abs(shown.rgb.astype(int) - hidden.rgb.astype(int)).max(axis=2) > 30
+    assert changed.mean() > 0.01, f"the towel covers {changed.mean():.4f} of the frame"

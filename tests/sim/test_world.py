@@ -252,3 +252,23 @@ def test_bad_task_config_names_file_and_key(tmp_path: Path, change: Any, key: st
     assert err.key == key and err.path == str(path)
     assert str(path) in str(err) and f": {key}:" in str(err)
     assert fragment in str(err)
+
+
+def test_pose_for_render_places_the_flex_vertices_as_forward_does() -> None:
+    """A renderer's copy of the state gets the towel's vertices (`mj_flex`), not only bodies."""
+    import mujoco
+
+    from vlaconf.drivers.description import load_robot
+    from vlaconf.sim.scene import pose_for_render
+    from vlaconf.sim.task_config import load_task
+    from vlaconf.sim.world import SimWorld
+
+    world = SimWorld(load_robot("fr3").sim_asset(), load_task("fold_towel"))
+    world.reset(5)
+    copy = mujoco.MjData(world.model)
+    copy.qpos[:] = world.data.qpos
+    mujoco.mj_kinematics(world.model, copy)
+    assert not np.allclose(copy.flexvert_xpos, world.data.flexvert_xpos)  # what the bug drew
+    pose_for_render(world.model, copy)
+    np.testing.assert_allclose(copy.flexvert_xpos, world.data.flexvert_xpos, atol=1e-9)
+    np.testing.assert_allclose(copy.cam_xpos, world.data.cam_xpos, atol=1e-9)
