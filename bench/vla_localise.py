@@ -21,16 +21,10 @@ import torch
 from vlaconf.policies.vla_checkpoint import load
 from vlaconf.policies.vla_data import load_demos
 from vlaconf.policies.vla_targets import Batcher, ChunkSpace
-from vlaconf.policies.vla_train import _kinematics
+from vlaconf.policies.vla_train import chunk_kinematics
 
 POINTS = {"cup_on_table": ["cup"], "duck_into_cooker": ["duck", "knob", "pot"],
           "fold_towel": ["corner00", "corner0n", "cornern0", "cornernn"]}
-
-
-def step_tasks(episode_end: np.ndarray, tasks: list[str]) -> np.ndarray:
-    """(N,) task name of each step, from the episodes' exclusive end indices."""
-    ends = np.unique(episode_end)
-    return np.asarray(tasks, dtype=object)[np.searchsorted(ends, episode_end)]
 
 
 @torch.inference_mode()
@@ -41,13 +35,15 @@ def predicted_points(ckpt_path: Path, demo_dirs: list[Path], every: int,
     model, cfg = ck.model.eval(), ck.model.cfg
     if not cfg.aux_points:
         raise SystemExit(f"{ckpt_path}: the model has no auxiliary key-point head (aux_points 0)")
+    if ck.norm.env_mean is None or ck.norm.env_std is None:
+        raise SystemExit(f"{ckpt_path}: field 'normalisation.env_mean': missing (trained "
+                         f"without key points, so its head's output cannot be read in metres)")
     demos = load_demos(demo_dirs, cfg.input_size)
-    space = ChunkSpace(demos, cfg.chunk, _kinematics(cfg, demos.robot))
+    space = ChunkSpace(demos, cfg.chunk, chunk_kinematics(cfg, demos.robot))
     batcher = Batcher(demos, ck.norm, ck.vocab, horizon=cfg.chunk, max_words=cfg.max_words,
                       shift=0, space=space, aux_points=cfg.aux_points)
     idx = np.arange(0, len(demos), every)
     k = 3 * cfg.aux_points
-    assert ck.norm.env_mean is not None and ck.norm.env_std is not None
     preds = []
     for lo in range(0, len(idx), batch):
         b = batcher.batch(idx[lo: lo + batch], None)
@@ -56,7 +52,7 @@ def predicted_points(ckpt_path: Path, demo_dirs: list[Path], every: int,
         preds.append(out.key_points.float().numpy() * ck.norm.env_std[:k] + ck.norm.env_mean[:k])
     assert demos.env is not None
     truth = demos.env[idx, :k].reshape(len(idx), -1, 3)
-    tasks = step_tasks(demos.episode_end, demos.tasks)[idx]
+    tasks = demos.step_tasks()[idx]
     return np.concatenate(preds).reshape(len(idx), -1, 3), truth, tasks
 
 
@@ -66,6 +62,8 @@ def main() -> None:
     p.add_argument("--demos", type=Path, nargs="+", required=True, help="held-out demo datasets")
     p.add_argument("--every", type=int, default=4, help="use every N-th frame")
     args = p.parse_args()
+    if args.every < 1:
+        p.error(f"--every must be at least 1, got {args.every}")
     torch.set_num_threads(1)
     pred, truth, tasks = predicted_points(args.checkpoint, args.demos, args.every)
     print(f"# {args.checkpoint}: {len(tasks)} frames of {', '.join(map(str, args.demos))}")

@@ -84,6 +84,11 @@ class DemoSet:
     def __len__(self) -> int:
         return len(self.state)
 
+    def step_tasks(self) -> npt.NDArray[np.str_]:
+        """(N,) the task name of each step (episodes are contiguous, in `tasks` order)."""
+        ends = np.unique(self.episode_end)  # one exclusive end per episode, in order
+        return np.asarray(self.tasks)[np.searchsorted(ends, self.episode_end)]
+
     def chunk_indices(self, horizon: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
         """(N, H) step indices of each step's action chunk and (N, H) validity."""
         raw = np.arange(len(self))[:, None] + np.arange(horizon)[None, :]

@@ -91,6 +91,9 @@ class VLAConfig:
         if not self.keypoint_dilations or any(d < 1 for d in self.keypoint_dilations):
             raise ValueError(f"keypoint_dilations must be one or more positive integers, "
                              f"got {self.keypoint_dilations}")
+        if self.keypoint_dilations != (1,) and not self.keypoint_image:
+            raise ValueError("keypoint_dilations shape the separate keypoint stem: they need "
+                             "keypoint_image > 0")
         if self.keypoint_image and (self.keypoint_image % self.image_size or not self.keypoints):
             raise ValueError(f"keypoint_image {self.keypoint_image} must be a multiple of "
                              f"image_size {self.image_size}, with keypoints > 0")
@@ -143,9 +146,8 @@ class VLAConfig:
             raise ValueError(f"unknown model field {unknown[0]!r}")
         # Fields added with v3 whose defaults changed: a header without them is a v2 model.
         kw = {"action_space": "joint_delta", "aux_points": 0, "keypoint_image": 0, **d}
-        for key in ("stem_channels", "keypoint_dilations"):
-            if key in kw:
-                kw[key] = tuple(kw[key])
+        if "stem_channels" in kw:
+            kw["stem_channels"] = tuple(kw["stem_channels"])
         return cls(**kw)
 
 

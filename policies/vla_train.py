@@ -110,15 +110,10 @@ class StepSampler:
     a task uniformly and then a step uniformly among that task's steps."""
 
     def __init__(self, demos: DemoSet, *, balanced: bool) -> None:
-        ends = np.unique(demos.episode_end)  # one exclusive end per episode, in order
-        starts = np.concatenate([[0], ends[:-1]])
-        names = sorted(set(demos.tasks))
-        groups: list[list[npt.NDArray[np.int64]]] = [[] for _ in names]
-        for lo, hi, task in zip(starts, ends, demos.tasks, strict=True):
-            groups[names.index(task)].append(np.arange(lo, hi, dtype=np.int64))
-        self.tasks = names
-        self.groups = [np.concatenate(g) for g in groups]
-        self.balanced = balanced and len(names) > 1
+        step_task = demos.step_tasks()
+        self.tasks = sorted(set(demos.tasks))
+        self.groups = [np.flatnonzero(step_task == name).astype(np.int64) for name in self.tasks]
+        self.balanced = balanced and len(self.tasks) > 1
         self._n = len(demos)
 
     def draw(self, rng: np.random.Generator, n: int) -> npt.NDArray[np.int64]:
@@ -132,7 +127,8 @@ class StepSampler:
         return out
 
 
-def _kinematics(mcfg: VLAConfig, robot: str) -> TcpKinematics | None:
+def chunk_kinematics(mcfg: VLAConfig, robot: str) -> TcpKinematics | None:
+    """The TCP kinematics a tcp_delta model's chunks need (None for joint deltas)."""
     if mcfg.action_space != "tcp_delta":
         return None
     from .vla_kinematics import kinematics
@@ -160,7 +156,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
         mcfg = cfg.model if len(vocab) <= cfg.model.vocab_size else replace(
             cfg.model, vocab_size=len(vocab))
         model = VLAModel(mcfg)
-    space = ChunkSpace(demos, model.cfg.chunk, _kinematics(model.cfg, demos.robot))
+    space = ChunkSpace(demos, model.cfg.chunk, chunk_kinematics(model.cfg, demos.robot))
     if not resume or not out.is_file():
         norm = Normaliser.fit(demos, model.cfg.chunk, space=space)
     model.train()

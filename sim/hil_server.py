@@ -25,8 +25,8 @@ surface the cup rests on, as there.
 
 Rendering reads a shadow `MjData`: a post-step callback copies `qpos` under a
 lock (about 1 us), the render thread (niced, so physics keeps 1.00x real time)
-runs `scene.pose_for_render` (kinematics, flex vertices, cameras) on its copy; rendering the live data would
-see torn states (franky-sim takes no lock around `mj_step`). Shadows, MSAA and
+runs `scene.pose_for_render` (kinematics, flex vertices, cameras) on its copy;
+rendering the live data would see torn states (franky-sim takes no lock around `mj_step`). Shadows, MSAA and
 reflections are off (5-20x cheaper on llvmpipe).
 """
 

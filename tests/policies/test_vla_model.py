@@ -195,3 +195,5 @@ def test_keypoint_dilations_widen_the_keypoint_stem_and_round_trip() -> None:
     for bad in [(), (0,), (1, -2)]:
         with pytest.raises(ValueError, match="keypoint_dilations"):
             VLAConfig(**{**base, "keypoint_dilations": bad})
+    with pytest.raises(ValueError, match="keypoint_image"):  # no separate stem to shape
+        VLAConfig(**{**base, "keypoint_image": 0, "keypoint_dilations": (1, 2)})

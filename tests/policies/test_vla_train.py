@@ -30,6 +30,11 @@ def test_balanced_draws_give_the_smallest_task_its_share() -> None:
     assert set(balanced.tolist()) == set(range(100))
 
 
+def test_step_tasks_name_each_steps_episode_task() -> None:
+    d = demos([3, 2, 1], ["cup_on_table", "fold_towel", "cup_on_table"])
+    assert d.step_tasks().tolist() == ["cup_on_table"] * 3 + ["fold_towel"] * 2 + ["cup_on_table"]
+
+
 def test_one_task_is_never_balanced() -> None:
     s = StepSampler(demos([30, 20], ["cup_on_table"] * 2), balanced=True)
     assert not s.balanced and s.tasks == ["cup_on_table"]

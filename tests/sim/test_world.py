@@ -18,6 +18,7 @@ from vlaconf.drivers.description import RobotDescription, load_robot
 from vlaconf.drivers.mujoco_arm import MujocoArm
 from vlaconf.drivers.mujoco_gripper import MujocoGripper
 from vlaconf.policies.ik import PoseIK
+from vlaconf.sim.scene import pose_for_render
 from vlaconf.sim.task_config import TaskConfig, load_task
 from vlaconf.sim.world import SimWorld
 
@@ -256,13 +257,6 @@ def test_bad_task_config_names_file_and_key(tmp_path: Path, change: Any, key: st
 
 def test_pose_for_render_places_the_flex_vertices_as_forward_does() -> None:
     """A renderer's copy of the state gets the towel's vertices (`mj_flex`), not only bodies."""
-    import mujoco
-
-    from vlaconf.drivers.description import load_robot
-    from vlaconf.sim.scene import pose_for_render
-    from vlaconf.sim.task_config import load_task
-    from vlaconf.sim.world import SimWorld
-
     world = SimWorld(load_robot("fr3").sim_asset(), load_task("fold_towel"))
     world.reset(5)
     copy = mujoco.MjData(world.model)
