@@ -51,3 +51,40 @@ def speed_scale(obs: Observation) -> float:
     gap = float(np.max(np.abs(obs.commanded_q - obs.q)))
     frac = (gap - FULL_SPEED_GAP) / (SLOW_GAP - FULL_SPEED_GAP)
     return float(np.clip(1.0 - frac * (1.0 - SLOW_FLOOR), SLOW_FLOOR, 1.0))
+
+
+# The governor's band [rad]: a chunk's gap above GOVERNOR_HIGH cuts the remembered speed,
+# one below GOVERNOR_LOW lets it recover. speed_scale alone is memoryless: an arm that
+# delivers 40 % of the plan's speed (a HIL simulator at 0.4x real time) settles where the gap
+# buys a 0.4 scale, about 0.15 rad, and a servo that far behind cuts across the Cartesian
+# line in joint space (the hand dipped 5 cm below a reach and the expert turned to "clear").
+# Remembering the cut holds the gap inside the band at any delivered speed.
+GOVERNOR_HIGH = 0.09
+GOVERNOR_LOW = 0.05
+GOVERNOR_CUT = 0.7  # per chunk above the band
+GOVERNOR_RECOVER = 1.15  # per chunk below it
+
+
+class SpeedGovernor:
+    """Chunk speed factor in [SLOW_FLOOR, 1] with memory: cut by GOVERNOR_CUT for every chunk
+    whose start finds the arm more than GOVERNOR_HIGH [rad] behind its commanded state,
+    raised by GOVERNOR_RECOVER for every chunk under GOVERNOR_LOW, and never above the
+    memoryless `speed_scale` of the same observation. One per policy; `reset` per episode."""
+
+    def __init__(self) -> None:
+        self.scale = 1.0
+
+    def reset(self) -> None:
+        self.scale = 1.0
+
+    def update(self, obs: Observation) -> float:
+        """The factor for the chunk planned from `obs` (call once per chunk)."""
+        if obs.commanded_q is None:
+            return self.scale
+        gap = float(np.max(np.abs(obs.commanded_q - obs.q)))
+        if gap > GOVERNOR_HIGH:
+            self.scale = max(SLOW_FLOOR, self.scale * GOVERNOR_CUT)
+        elif gap < GOVERNOR_LOW:
+            self.scale = min(1.0, self.scale * GOVERNOR_RECOVER)
+        return min(self.scale, speed_scale(obs))
+

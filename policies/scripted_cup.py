@@ -20,7 +20,7 @@ import numpy as np
 
 from vlaconf.policies.base import Observation, PolicyMetadata, PolicyOutput
 from vlaconf.policies.ik import FloatArray, PoseIK
-from vlaconf.policies.motion import plan_start, speed_scale
+from vlaconf.policies.motion import SpeedGovernor, plan_start
 from vlaconf.sim.task_config import CupOnTableConfig
 from vlaconf.sim.world import SimWorld
 
@@ -62,6 +62,7 @@ class ScriptedCupExpert:
         self._closed_since: float | None = None
         self._last_plan: tuple[int, FloatArray] | None = None
         self._hold_at = np.zeros(3)
+        self._governor = SpeedGovernor()
         self.phase = "reach"
 
     @property
@@ -73,6 +74,7 @@ class ScriptedCupExpert:
     def reset(self, *, instruction: str, seed: int) -> None:
         self._closed_since = None
         self._last_plan = None
+        self._governor.reset()
         self.phase = "reach"
 
     def infer(self, obs: Observation) -> PolicyOutput:
@@ -88,7 +90,7 @@ class ScriptedCupExpert:
         speed = float(np.linalg.norm(v_now))
         self._hold_at = start + v_now * speed / (2.0 * self.config.accel)
         waypoint, closure = self._decide(obs, tcp, cup)
-        rows = self._plan(q_start, waypoint, closure, v_now, speed_scale(obs))
+        rows = self._plan(q_start, waypoint, closure, v_now, self._governor.update(obs))
         self._last_plan = (obs.step, rows)
         return PolicyOutput(actions=rows)
 
@@ -175,7 +177,7 @@ class ScriptedCupExpert:
     def _plan(self, q: FloatArray, waypoint: FloatArray, closure: float,
               v_now: FloatArray, scale: float = 1.0) -> FloatArray:
         """Rows along the straight TCP line from the start (row 0) towards `waypoint`, at
-        `scale` of the TCP and joint speeds (below 1 while the arm lags, `speed_scale`).
+        `scale` of the TCP and joint speeds (below 1 while the arm lags, `SpeedGovernor`).
 
         The TCP speed follows a trapezoid: from the speed already commanded along this
         direction, up by `accel` per second to `speed`, and down so it arrives at rest.

@@ -110,6 +110,16 @@ class HilEnvironment:
         st = self._fresh()
         return None if st is None else bool(st["success"])
 
+    def sim_clock(self) -> tuple[float, float] | None:
+        """(sim_time of the newest status however old, time.monotonic() now) [s]; None before
+        any status. Two samples give the server's pace, sim seconds per wall second (1.0 on a
+        host that keeps up; a server that stalled has published nothing new, which counts)."""
+        with self._lock:
+            st = self._status
+        if st is None:
+            return None
+        return float(st["sim_time"]), time.monotonic()
+
     def privileged(self) -> dict[str, np.ndarray]:
         st = self._fresh()
         if st is None:

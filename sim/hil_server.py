@@ -424,14 +424,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--home", type=float, nargs=7, default=None, metavar="Q",
                    help="initial joint positions [rad] (default: franky-sim's)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rate", type=float, default=1.0,
+                   help="physics pace as a fraction of real time (below 1: a slow simulator, "
+                        "to test how a policy copes with an arm that lags its commands)")
     p.add_argument("-v", "--verbose", action="store_true")
     args = p.parse_args(argv)
+    if not 0.0 < args.rate <= 1.0:
+        p.error(f"--rate must be in (0, 1], got {args.rate}")
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     listen = args.zenoh_listen or ["tcp/127.0.0.1:7447"]
     server = HilServer(host=args.host, task=load_task(args.task), robot=args.robot,
                        initial_q=args.home, zenoh_cfg=zenoh_config(listen=listen),
-                       camera_fps=args.camera_fps, seed=args.seed)
+                       camera_fps=args.camera_fps, seed=args.seed, rate=args.rate)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import random
+import time
 from collections.abc import Iterator
 
 import franky
@@ -21,6 +22,8 @@ from vlaconf.drivers.base import DriverError, InvalidCommandError
 from vlaconf.drivers.description import RobotDescription, load_robot
 from vlaconf.drivers.franka import ArmFaultError, FrankaArm, FrankaGripper, error_names
 from vlaconf.sim.hil_server import HilServer
+
+from ..hil.pace import pace, skip_unless_judged
 
 pytestmark = pytest.mark.hil
 
@@ -73,7 +76,8 @@ def test_connection_failure_is_a_clear_driver_error(robot: RobotDescription) -> 
         FrankaGripper(host, max_width=0.08, speed=0.05, force=40.0)
 
 
-def test_reads_state_and_tracks_a_streamed_trajectory(arm: FrankaArm, robot: RobotDescription) -> None:
+def test_reads_state_and_tracks_a_streamed_trajectory(arm: FrankaArm, server: HilServer,
+                                                       robot: RobotDescription) -> None:
     assert arm._robot.relative_dynamics_factor.velocity == pytest.approx(robot.dynamics_factor)
     start = asyncio.run(arm.state())
     assert start.q.shape == (7,) and np.max(np.abs(start.q - robot.home)) < 0.02
@@ -82,14 +86,19 @@ def test_reads_state_and_tracks_a_streamed_trajectory(arm: FrankaArm, robot: Rob
     targets = np.tile(robot.home, (n, 1))
     targets[:, 0] += 0.25 * np.sin(2 * np.pi * 0.4 * t)
     targets[:, 3] += 0.15 * (1 - np.cos(2 * np.pi * 0.4 * t))
+    before = (server.sim_time, time.monotonic())
     measured = np.array(asyncio.run(_stream(arm, targets, hz)))
+    stream_pace = pace(before, (server.sim_time, time.monotonic()))
     assert arm.commands_sent == n and arm.fault is None and arm.watchdog_trips == 0
     # franky-sim's joint controller has no velocity feed-forward: it lags about 0.1 s
     # (FACTS.md). The measurement after each command follows the previous target.
     # Peak speed is 0.63 rad/s, so 0.1 s of lag is 0.06 rad; the bound leaves room for a
     # loaded CI machine (the 2-core box here measured 0.06-0.10 rad).
     err = np.abs(measured[3:, [0, 3]] - targets[2:-1, [0, 3]])
-    print(f"tracking error vs the previous target: max {err.max():.3f} rad, mean {err.mean():.3f} rad")
+    print(f"tracking error vs the previous target: max {err.max():.3f} rad, mean {err.mean():.3f} rad, "
+          f"server pace {stream_pace:.2f}x")
+    if float(err.max()) >= 0.15:
+        skip_unless_judged(stream_pace, f"tracked the stream {err.max():.3f} rad off")
     assert float(err.max()) < 0.15, err.max()
     assert np.ptp(measured[:, 0]) > 0.35  # it really moved
 

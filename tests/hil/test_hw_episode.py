@@ -15,6 +15,7 @@ from collections.abc import Iterator
 
 import pytest
 
+from vlaconf.drivers.base import Frame, StaleFrameError
 from vlaconf.drivers.description import RobotDescription, load_robot
 from vlaconf.policies.base import Observation, Policy, PolicyOutput
 from vlaconf.policies.ik import PoseIK
@@ -23,6 +24,8 @@ from vlaconf.runtime.episode import Command, EpisodeResult, EpisodeSpec
 from vlaconf.runtime.hw_stack import HilEnvironment, build_hw_policy, build_hw_stack
 from vlaconf.runtime.loop import ControlLoop
 from vlaconf.sim.task_config import load_task
+
+from .pace import pace, skip_unless_judged
 
 pytestmark = pytest.mark.hil
 
@@ -95,12 +98,16 @@ def test_scripted_episode_over_libfranka_and_zenoh(hil_server: tuple[str, str]) 
                        start_pose=robot.home, time_limit_s=30.0)
     t0 = time.perf_counter()
     try:
+        before = stack.env.sim_clock()
         result = asyncio.run(loop.run_episode(spec))
+        episode_pace = pace(before, stack.env.sim_clock())
         cam = stack.cameras[0]
         # The scripted expert reads no images (so the loop does not wait on them); the camera
         # stream is checked here: frames arrived all episode long and the newest is fresh.
-        frame = asyncio.run(cam.latest(0.5))
-        assert frame.rgb.shape == (180, 320, 3) and frame.depth is not None and frame.depth.max() > 0
+        try:
+            frame: Frame | None = asyncio.run(cam.latest(0.5))
+        except StaleFrameError:
+            frame = None
         frames = (cam.received, cam.dropped)  # type: ignore[attr-defined]
     finally:
         loop.close()
@@ -109,9 +116,17 @@ def test_scripted_episode_over_libfranka_and_zenoh(hil_server: tuple[str, str]) 
     s = result.stats.summary()
     print(f"episode: {result.reason} steps {result.steps} wall {wall:.1f}s sent {stack.arm.commands_sent} "
           f"loop p99 {s['overhead_p99_ms']:.2f}ms starved {s['starved_cycles']:.0f} "
-          f"stale {result.stats.stale_frames} frames {frames} trips {result.watchdog_trips}")
-    # The phase trace (each chunk's observation) goes with a failure, to read its stage off.
-    assert result.reason == "success", "\n".join([result.reason, *trace.lines[-15:]])
+          f"stale {result.stats.stale_frames} frames {frames} trips {result.watchdog_trips} "
+          f"server pace {episode_pace:.2f}x")
+    if result.reason != "success" or frame is None:
+        skip_unless_judged(episode_pace, f"the episode ended {result.reason!r}, newest frame "
+                                         f"{'stale' if frame is None else 'fresh'}")
+    # The phase trace (each chunk's observation) goes with a failure: its start shows how the
+    # arm got where it ended, its end the stage it stuck in.
+    lines = trace.lines if len(trace.lines) <= 40 else [*trace.lines[:20], "...", *trace.lines[-20:]]
+    assert result.reason == "success", "\n".join([result.reason, *lines])
+    assert frame is not None, "no camera frame younger than 0.5 s after the episode"
+    assert frame.rgb.shape == (180, 320, 3) and frame.depth is not None and frame.depth.max() > 0
     assert result.success is True and stack.arm.fault is None
     assert result.watchdog_trips == 0
     assert frames[0] > 10

@@ -15,7 +15,14 @@ from vlaconf.drivers.mujoco_arm import MujocoArm
 from vlaconf.drivers.mujoco_gripper import MujocoGripper
 from vlaconf.policies.base import Observation, Policy
 from vlaconf.policies.ik import IKError, PoseIK
-from vlaconf.policies.motion import speed_scale
+from vlaconf.policies.motion import (
+    GOVERNOR_CUT,
+    GOVERNOR_HIGH,
+    GOVERNOR_RECOVER,
+    SLOW_FLOOR,
+    SpeedGovernor,
+    speed_scale,
+)
 from vlaconf.policies.scripted_cup import ScriptedCupExpert
 from vlaconf.sim.task_config import load_task
 from vlaconf.sim.world import SimWorld
@@ -300,3 +307,24 @@ def test_a_lagging_arm_slows_the_next_chunk(rig: Rig, robot: RobotDescription) -
 def _obs_at(q: np.ndarray) -> Observation:
     return Observation(q=q, dq=np.zeros(7), gripper_width=0.08, gripper_command=0.0,
                        instruction="", step=0, timestamp=0.0)
+
+
+def test_the_speed_governor_remembers_a_lagging_arm() -> None:
+    """An arm that keeps lagging a little past the band is slowed chunk after chunk (where the
+    memoryless scale would stay near 1), recovers once it keeps up, and starts each episode
+    at full speed."""
+    q = np.zeros(7)
+    lag = q.copy()
+    lag[1] = GOVERNOR_HIGH + 0.005
+    lagging = dataclasses.replace(_obs_at(lag), commanded_q=q)
+    gov = SpeedGovernor()
+    scales = [gov.update(lagging) for _ in range(4)]
+    assert speed_scale(lagging) == 1.0  # inside FULL_SPEED_GAP: no memoryless slow-down
+    assert scales == sorted(scales, reverse=True) and scales[-1] == pytest.approx(GOVERNOR_CUT ** 4)
+    for _ in range(30):
+        gov.update(lagging)
+    assert gov.scale == SLOW_FLOOR
+    keeping_up = dataclasses.replace(_obs_at(q), commanded_q=q)
+    assert gov.update(keeping_up) == pytest.approx(SLOW_FLOOR * GOVERNOR_RECOVER)
+    gov.reset()
+    assert gov.update(lagging) == pytest.approx(GOVERNOR_CUT)
