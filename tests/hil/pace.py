@@ -14,8 +14,10 @@ import math
 
 import pytest
 
-# Sim seconds per wall second. The HIL set passes at 0.97x with 18 stalls (CI); at 0.7x the
-# cup expert's governor still holds the tracking gap inside its band.
+# Sim seconds per wall second. Measured here before the cup expert's speed governor: at
+# 0.75-0.85x the scripted episode passed 3 runs of 9, at 0.1-0.4x none of 14. The CI
+# failure that started this was at 0.97x over the server's life (18 stalls), so a failure
+# above this bound is still a failure to read.
 MIN_JUDGED_PACE = 0.7
 
 
