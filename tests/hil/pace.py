@@ -14,10 +14,11 @@ import math
 
 import pytest
 
-# Sim seconds per wall second. Measured here before the cup expert's speed governor: at
-# 0.75-0.85x the scripted episode passed 3 runs of 9, at 0.1-0.4x none of 14. The CI
-# failure that started this was at 0.97x over the server's life (18 stalls), so a failure
-# above this bound is still a failure to read.
+# Sim seconds per wall second. Measured here before the cup expert's speed governor, with
+# busy neighbour threads: between 0.13x and 0.84x the scripted episode passed about one run
+# in three (the others: stale task status, IKError, time_limit, a stale last frame); at full
+# pace it passed every run. The CI failure that started this was at 0.97x over the server's
+# life (18 stalls), so a failure above this bound is still a failure to read.
 MIN_JUDGED_PACE = 0.7
 
 
