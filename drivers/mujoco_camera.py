@@ -174,6 +174,18 @@ class MujocoCamera:
             raise StaleFrameError(self._camera, age, max_age)
         return frame
 
+    def render_current(self) -> Frame:
+        """Lockstep only: render the world as it is now, outside the slot cadence and the
+        latency model (a pose set by hand, e.g. a scene layout for localisation training).
+        The frame carries index -1 and is not stored as the newest; the noise of the
+        current episode's slot 0 applies. Hold no world lock when calling."""
+        if self._realtime:
+            raise DriverError(f"camera {self._camera!r}: render_current is for lockstep worlds")
+        w = self._world
+        with w.lock:
+            slot = _Slot(-1, 0, w.time, w.data.qpos.copy(), w.data.qvel.copy())
+        return self._render(slot)
+
     # --- rendering ----------------------------------------------------------------
 
     def _ensure_renderers(self) -> None:

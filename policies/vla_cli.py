@@ -2,6 +2,9 @@
 
     python -m vlaconf.policies.vla_cli train --demos DIR [DIR ...] --out CKPT [--minutes M]
         [--resume] [--seed S] [--batch B] [--no-bf16] [--max-steps N] [--threads T]
+        [--layouts FILE ...] [--layout-batch B]
+    python -m vlaconf.policies.vla_cli layouts --tasks T [T ...] --count N --out FILE [--seed S]
+        [--size PX]    (rendered scene layouts for the key-point loss, vla_layouts.py)
     python -m vlaconf.policies.vla_cli info CKPT
     python -m vlaconf.policies.vla_cli serve --policy CKPT [--host H] [--port P] [--flow-steps N]
         [--threads T]    (openpi's websocket protocol, docs/openpi.md)
@@ -20,6 +23,7 @@ import torch
 
 from .vla_checkpoint import VLACheckpointError, load
 from .vla_data import DemoFormatError
+from .vla_layouts import Layouts, render_layouts
 from .vla_model import VLAConfig
 from .vla_train import TrainConfig, train
 
@@ -61,6 +65,16 @@ def _parser() -> argparse.ArgumentParser:
                    help="flow-matching draws per sample and trunk pass")
     t.add_argument("--attention", choices=("math", "default"), default=None,
                    help="SDPA backend of the trunk (default: TrainConfig's, bench/vla_train.py)")
+    t.add_argument("--layouts", type=Path, nargs="+", default=[],
+                   help="rendered layout files (vlaconf-policy layouts): key-point loss on them too")
+    t.add_argument("--layout-batch", type=int, default=None, help="layout frames per step")
+    lay = sub.add_parser("layouts", help="render scene layouts and their key points")
+    lay.add_argument("--tasks", nargs="+", required=True, help="task names")
+    lay.add_argument("--count", type=int, required=True, help="layouts per task")
+    lay.add_argument("--seed", type=int, default=100_000,
+                     help="first reset seed (default apart from the demos' 1000-9999)")
+    lay.add_argument("--size", type=int, default=128, help="frame size [px]: the model's input")
+    lay.add_argument("--out", type=Path, required=True, help="output file (.npz)")
     i = sub.add_parser("info", help="print a checkpoint's header")
     i.add_argument("checkpoint", type=Path)
     s = sub.add_parser("serve", help="serve a checkpoint over openpi's websocket protocol")
@@ -95,6 +109,18 @@ def _model_config(args: argparse.Namespace) -> VLAConfig:
     return replace(VLAConfig(), **kw)  # type: ignore[arg-type]
 
 
+def _layouts(args: argparse.Namespace) -> int:
+    if args.count < 1:
+        raise ValueError(f"--count must be >= 1, got {args.count}")
+    if args.size not in (64, 128):
+        raise ValueError(f"--size must be a model input size (64 or 128), got {args.size}")
+    seeds = list(range(args.seed, args.seed + args.count))
+    lay = Layouts.concat([render_layouts(t, seeds, args.size) for t in args.tasks])
+    lay.save(args.out)
+    print(f"layouts={len(lay)} tasks={','.join(args.tasks)} size={args.size} out={args.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
@@ -114,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
             except OSError as exc:  # the port is taken, or the address is not this machine's
                 raise ValueError(f"cannot serve on {args.host}:{args.port}: {exc}") from exc
             return 0
+        if args.cmd == "layouts":
+            return _layouts(args)
         if args.threads is not None:
             torch.set_num_threads(args.threads)
         cfg = TrainConfig(minutes=args.minutes, max_steps=args.max_steps, batch=args.batch,
@@ -124,10 +152,14 @@ def main(argv: list[str] | None = None) -> int:
             cfg = replace(cfg, flow_samples=args.flow_samples)
         if args.attention is not None:
             cfg = replace(cfg, attention=args.attention)
+        if args.layouts:
+            cfg = replace(cfg, layouts=tuple(args.layouts))
+        if args.layout_batch is not None:
+            cfg = replace(cfg, layout_batch=args.layout_batch)
         command = shlex.join(["vlaconf-policy", *(sys.argv[1:] if argv is None else argv)])
         res = train(list(args.demos), args.out, cfg, resume=args.resume, command=command,
                     corrections=list(args.corrections))
-    except (VLACheckpointError, DemoFormatError, ValueError) as exc:
+    except (VLACheckpointError, DemoFormatError, ValueError) as exc:  # LayoutsError included
         print(f"vlaconf-policy: error: {exc}", file=sys.stderr)
         return 2
     print(f"train_steps={res.steps} train_samples={res.samples} "

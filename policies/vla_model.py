@@ -165,6 +165,17 @@ class TrunkOutput:
     key_points: Tensor | None = None  # (B, 3 * aux_points) predicted, normalised
 
 
+def key_point_loss(pred: Tensor, env: Tensor) -> Tensor:
+    """Mean squared error over the finite entries of `env` (B, 3 * aux_points), normalised
+    key points with NaN where a task has fewer points; 0 when none is finite."""
+    pred = pred.float()
+    have = torch.isfinite(env)
+    if not bool(have.any()):
+        return pred.sum() * 0.0
+    diff = torch.where(have, pred - torch.nan_to_num(env), torch.zeros_like(pred))
+    return (diff ** 2).sum() / have.sum()
+
+
 def _time_embedding(t: Tensor, dim: int) -> Tensor:
     """Sinusoidal embedding of flow time t in [0, 1]: (B,) -> (B, dim)."""
     half = dim // 2
@@ -284,6 +295,17 @@ class VLAModel(nn.Module):
                            language=tapped[:, nv: nv + nw], language_mask=word_mask,
                            keypoint_xy=xy, key_points=points)
 
+    def locate(self, image: Tensor) -> Tensor:
+        """image (B, 3, S, S) in [0, 1] -> (B, 3 * aux_points) normalised key points, by the
+        keypoint path alone (no token stem, no transformer): what `trunk` puts in
+        `key_points`, for the auxiliary loss on frames without actions (scene layouts)."""
+        if self.aux_head is None:
+            raise ValueError("locate needs a model with aux_points > 0")
+        x_in = image * 2.0 - 1.0  # without keypoint_image the input is the token stem's size
+        feat = self.keypoint_stem(x_in) if self.keypoint_stem is not None else self.stem_fine(x_in)
+        out: Tensor = self.aux_head(self._keypoint_xy(feat))
+        return out
+
     def velocity(self, x_t: Tensor, t: Tensor, context: Tensor) -> Tensor:
         """x_t (B, H, A) noisy normalised chunk; t (B,) in [0, 1]; context (B, C) -> (B, H, A)."""
         b = x_t.shape[0]
@@ -313,11 +335,7 @@ class VLAModel(nn.Module):
         weight = torch.where(action_valid, 1.0, 0.5).repeat(n, 1)[:, :, None]
         loss = (err * weight).sum() / (weight.sum() * self.cfg.action_dim)
         if env is not None and out.key_points is not None:
-            pred = out.key_points.float()
-            have = torch.isfinite(env)
-            if bool(have.any()):
-                diff = torch.where(have, pred - torch.nan_to_num(env), torch.zeros_like(pred))
-                loss = loss + aux_weight * (diff ** 2).sum() / have.sum()
+            loss = loss + aux_weight * key_point_loss(out.key_points, env)
         return loss
 
     @torch.no_grad()

@@ -23,7 +23,8 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from . import vla_checkpoint as ck
 from .vla_data import SCENE_KEY, DemoSet, load_demos
 from .vla_kinematics import TcpKinematics
-from .vla_model import VLAConfig, VLAModel
+from .vla_layouts import LayoutBatcher, Layouts
+from .vla_model import VLAConfig, VLAModel, key_point_loss
 from .vla_targets import Batcher, ChunkSpace, Normaliser
 from .vla_vocab import Vocab
 
@@ -61,6 +62,12 @@ class TrainConfig:
     # the trunk, so 4 draws give the head 4x the flow-matching signal at ~10 % more time.
     flow_samples: int = 4
     aux_weight: float = 1.0  # auxiliary key-point loss (models with aux_points > 0)
+    # Rendered scene layouts (`vla_layouts`): each step adds the key-point loss of
+    # `layout_batch` layout frames (keypoint path only, about a tenth of a demo sample's
+    # cost), so the path sees thousands of object placements rather than one per demo.
+    layouts: tuple[Path, ...] = ()
+    layout_batch: int = 32
+    layout_weight: float = 1.0
     seed: int = 0
     save_every_s: float = 120.0
     camera: str = SCENE_KEY
@@ -79,6 +86,8 @@ class TrainConfig:
     model: VLAConfig = field(default_factory=VLAConfig)
 
     def __post_init__(self) -> None:
+        if self.layouts and self.layout_batch < 1:
+            raise ValueError(f"TrainConfig.layout_batch must be >= 1 with layouts, got {self.layout_batch}")
         if self.attention not in ATTENTION:
             raise ValueError(f"TrainConfig.attention must be one of {ATTENTION}, "
                              f"got {self.attention!r}")
@@ -136,6 +145,20 @@ def chunk_kinematics(mcfg: VLAConfig, robot: str) -> TcpKinematics | None:
     return kinematics(robot)
 
 
+def _layout_batcher(cfg: TrainConfig, mcfg: VLAConfig, norm: Normaliser) -> LayoutBatcher | None:
+    if not cfg.layouts:
+        return None
+    if not mcfg.aux_points:
+        raise ValueError("--layouts need a model with aux_points > 0 (a resumed checkpoint "
+                         "without the auxiliary head cannot use them)")
+    lay = Layouts.concat([Layouts.load(p) for p in cfg.layouts])
+    if norm.env_mean is None:
+        raise ValueError("--layouts need demos with observation.environment_state (the "
+                         "normaliser has no key-point statistics)")
+    env = norm.norm_env(lay.env)[:, : 3 * mcfg.aux_points]
+    return LayoutBatcher(lay, env, input_size=mcfg.input_size)
+
+
 def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = False,
           command: str = "", corrections: list[Path] | None = None) -> TrainResult:
     """Train on every usable episode under `demo_dirs` and the intervention runs of the
@@ -168,6 +191,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
     batcher = Batcher(demos, norm, vocab, horizon=model.cfg.chunk, max_words=model.cfg.max_words,
                       shift=cfg.shift_px, space=space, aux_points=model.cfg.aux_points)
     rng = np.random.default_rng(cfg.seed + step0)
+    layouts = _layout_batcher(cfg, model.cfg, norm)
     sampler = StepSampler(demos, balanced=cfg.task_balance)
     gen = torch.Generator().manual_seed(cfg.seed + step0)
     history = [*provenance.get("history", []), {"command": command, "from_step": step0}]
@@ -178,6 +202,9 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "batch": cfg.batch, "lr": cfg.lr, "bf16": cfg.bf16,
                        "flow_samples": cfg.flow_samples, "aux_weight": cfg.aux_weight,
                        "attention": cfg.attention, "task_balance": sampler.balanced,
+                       "layouts": [str(p) for p in cfg.layouts],
+                       "layout_frames": 0 if layouts is None else len(layouts.frames),
+                       "layout_batch": cfg.layout_batch, "layout_weight": cfg.layout_weight,
                        "steps_per_task": {t: len(g) for t, g in
                                           zip(sampler.tasks, sampler.groups, strict=True)}})
 
@@ -215,6 +242,9 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                                   b["actions"], b["action_valid"], generator=gen,
                                   flow_samples=cfg.flow_samples, env=b.get("env"),
                                   aux_weight=cfg.aux_weight)
+                if layouts is not None:
+                    img, env = layouts.batch(rng, cfg.layout_batch)
+                    loss = loss + cfg.layout_weight * key_point_loss(model.locate(img), env)
             opt.zero_grad(set_to_none=True)
             loss.backward()  # type: ignore[no-untyped-call]  # the forward's kernel picks its own
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

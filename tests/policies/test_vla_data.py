@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,10 +12,12 @@ import torch
 from vlaconf.policies import vla_checkpoint as ck
 from vlaconf.policies.vla_cli import main
 from vlaconf.policies.vla_data import DemoFormatError, load_demos
+from vlaconf.policies.vla_layouts import Layouts
+from vlaconf.policies.vla_model import key_point_loss
 from vlaconf.policies.vla_targets import Batcher, Normaliser
 from vlaconf.policies.vla_train import TrainConfig, train
 from vlaconf.policies.vla_vocab import Vocab
-from vlaconf.runtime.dataset_schema import ACTION_EXPERT, VideoKey, base_schema
+from vlaconf.runtime.dataset_schema import ACTION_EXPERT, ENVIRONMENT_STATE, VideoKey, base_schema
 from vlaconf.runtime.dataset_writer import DatasetWriter
 from vlaconf.tests.policies.test_vla_model import TINY
 
@@ -23,11 +26,15 @@ INSTR = "put the cup on the black area of the table"
 
 def write_demos(root: Path, lengths: tuple[int, ...] = (12, 9, 7),
                 success: tuple[bool, ...] = (True, False, True),
-                teleop: tuple[range, ...] = (), dart_offset: float | None = None) -> None:
+                teleop: tuple[range, ...] = (), dart_offset: float | None = None,
+                env: bool = False) -> None:
     """teleop: per episode, the steps recorded as interventions (source 'teleop');
-    dart_offset: record `action.expert` as the sent action minus this on the joints."""
+    dart_offset: record `action.expert` as the sent action minus this on the joints;
+    env: record a cup key point per step (observation.environment_state)."""
     key = VideoKey(name="observation.images.scene", height=48, width=64)
     schema = base_schema() if dart_offset is None else base_schema().with_columns(ACTION_EXPERT)
+    if env:
+        schema = schema.with_columns(ENVIRONMENT_STATE)
     with DatasetWriter(root, schema=schema, fps=15, robot_type="fr3",
                        video_keys=(key,)) as w:
         for e, (n, ok) in enumerate(zip(lengths, success, strict=True)):
@@ -45,6 +52,10 @@ def write_demos(root: Path, lengths: tuple[int, ...] = (12, 9, 7),
                 row = {"observation.state": q, "action": a, "elapsed_s": i / 15,
                        "command_source": source,
                        "cycle_time_ms": 1.0, "starved": False, "intervention": helped}
+                if env:
+                    point = np.full(12, np.nan, np.float32)
+                    point[:3] = (0.4 + 0.02 * e, 0.1 - 0.01 * i, 0.045)
+                    row[ENVIRONMENT_STATE.name] = point
                 if dart_offset is not None:
                     expert = a.copy()
                     expert[:7] -= np.float32(dart_offset)
@@ -112,6 +123,49 @@ def test_train_then_resume_continues_the_count(tmp_path: Path, demo_dir: Path) -
     assert loaded.train["train_steps"] == 6 and loaded.train["episodes"] == 2
     assert [h["from_step"] for h in loaded.train["history"]] == [0, 3]
     assert loaded.model.cfg.tap_layer == TINY.tap_layer
+
+
+def _blob_layouts(n: int, size: int) -> Layouts:
+    """Synthetic layouts: a white square at the cup's (x, y), in the demos' range of both
+    (learnable from pixels); z as the demos' (constant)."""
+    rng = np.random.default_rng(1)
+    env = np.full((n, 12), np.nan, np.float32)
+    env[:, 0] = rng.uniform(0.40, 0.44, n)
+    env[:, 1] = rng.uniform(0.0, 0.1, n)
+    env[:, 2] = 0.045
+    frames = np.zeros((n, size, size, 3), np.uint8)
+    for k, (x, y) in enumerate(env[:, :2]):
+        col, row = int((x - 0.40) / 0.04 * (size - 3)), int(y / 0.1 * (size - 3))
+        frames[k, row: row + 3, col: col + 3] = 255
+    return Layouts(frames=frames, env=env, tasks=np.full(n, "cup_on_table"),
+                   seeds=np.arange(n, dtype=np.int64))
+
+
+def test_layouts_add_their_key_point_loss(tmp_path: Path) -> None:
+    """Trained with the layouts' loss, the keypoint path locates the layouts' cup better than
+    the same run without them; the checkpoint names the layouts it saw."""
+    demos = tmp_path / "env_demos"
+    write_demos(demos, env=True)
+    lay = _blob_layouts(64, TINY.input_size)
+    lay.save(tmp_path / "lay.npz")
+    model = replace(TINY, aux_points=1, keypoints=4)
+    base = TrainConfig(minutes=None, max_steps=150, batch=4, bf16=False, progress=False, lr=3e-3,
+                       model=model)
+    losses = {}
+    for name, cfg in (("with", replace(base, layouts=(tmp_path / "lay.npz",), layout_batch=32)),
+                      ("without", base)):
+        out = tmp_path / f"{name}.safetensors"
+        train([demos], out, cfg)
+        loaded = ck.load(out)
+        env = torch.from_numpy(loaded.norm.norm_env(lay.env)[:, :3])
+        img = torch.from_numpy(lay.frames).permute(0, 3, 1, 2).float() / 255.0
+        with torch.no_grad():
+            losses[name] = float(key_point_loss(loaded.model.locate(img), env))
+        assert loaded.train["layout_frames"] == (64 if name == "with" else 0)
+    assert losses["with"] < 0.5 * losses["without"], losses
+    with pytest.raises(ValueError, match="aux_points > 0"):
+        train([demos], tmp_path / "x.safetensors",
+              replace(base, model=TINY, layouts=(tmp_path / "lay.npz",)))
 
 
 def test_cli_train_and_info(tmp_path: Path, demo_dir: Path, capsys: pytest.CaptureFixture[str]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from vlaconf.policies.vla_model import VLAConfig, VLAModel
+from vlaconf.policies.vla_model import VLAConfig, VLAModel, key_point_loss
 
 TINY = VLAConfig(image_size=16, stem_channels=(8, 16), d_model=32, n_layers=2, n_heads=2,
                  ff_mult=2, vocab_size=20, max_words=6, chunk=16, head_hidden=256, time_dim=16,
@@ -197,3 +197,25 @@ def test_keypoint_dilations_widen_the_keypoint_stem_and_round_trip() -> None:
             VLAConfig(**{**base, "keypoint_dilations": bad})
     with pytest.raises(ValueError, match="keypoint_image"):  # no separate stem to shape
         VLAConfig(**{**base, "keypoint_image": 0, "keypoint_dilations": (1, 2)})
+
+
+@pytest.mark.parametrize("keypoint_image", [0, 32])
+def test_locate_is_the_trunks_key_point_path_alone(keypoint_image: int) -> None:
+    torch.manual_seed(0)
+    cfg = VLAConfig(**{**TINY.to_json(), "keypoints": 4, "aux_points": 2,
+                       "keypoint_image": keypoint_image})
+    m = VLAModel(cfg).eval()
+    inp = _inputs(3, cfg)
+    inp["image"] = torch.rand(3, 3, cfg.input_size, cfg.input_size)
+    out = m.trunk(**inp)
+    assert out.key_points is not None and out.key_points.shape == (3, 6)
+    torch.testing.assert_close(m.locate(inp["image"]), out.key_points)
+    with pytest.raises(ValueError, match="aux_points > 0"):
+        VLAModel(TINY).locate(inp["image"])
+
+
+def test_key_point_loss_counts_only_the_points_a_task_has() -> None:
+    pred = torch.tensor([[1.0, 2.0, 3.0, 9.0]])
+    env = torch.tensor([[1.0, 0.0, float("nan"), float("nan")]])
+    assert float(key_point_loss(pred, env)) == pytest.approx(2.0)  # (0 + 4) / 2 finite entries
+    assert float(key_point_loss(pred, torch.full((1, 4), float("nan")))) == 0.0

@@ -1,0 +1,68 @@
+"""Rendered scene layouts: frames and key points per seed, the file format, the batcher."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vlaconf.policies.vla_layouts import LayoutBatcher, Layouts, LayoutsError, render_layouts
+from vlaconf.sim.key_points import SIZE
+
+
+@pytest.fixture(scope="module")
+def cup_layouts() -> Layouts:
+    return render_layouts("cup_on_table", [5, 6, 5], 64, progress=False)
+
+
+def test_each_seed_renders_its_own_layout_and_replays(cup_layouts: Layouts) -> None:
+    lay = cup_layouts
+    assert lay.frames.shape == (3, 64, 64, 3) and lay.frames.dtype == np.uint8
+    assert lay.env.shape == (3, SIZE) and list(lay.tasks) == ["cup_on_table"] * 3
+    assert np.isfinite(lay.env[:, :3]).all() and np.isnan(lay.env[:, 3:]).all()  # the cup only
+    assert 0.0 < lay.env[0, 2] < 0.2  # on the table, not at the origin
+    np.testing.assert_array_equal(lay.frames[0], lay.frames[2])  # seed 5 twice: one layout
+    np.testing.assert_array_equal(lay.env[0], lay.env[2])
+    assert not np.array_equal(lay.env[0], lay.env[1])  # another seed moves the cup
+    assert float(np.abs(lay.frames[0].astype(int) - lay.frames[1].astype(int)).mean()) > 1.0
+
+
+def test_save_load_and_clear_errors(cup_layouts: Layouts, tmp_path: Path) -> None:
+    path = tmp_path / "lay.npz"
+    cup_layouts.save(path)
+    back = Layouts.load(path)
+    np.testing.assert_array_equal(back.frames, cup_layouts.frames)
+    np.testing.assert_array_equal(back.seeds, [5, 6, 5])
+    with pytest.raises(LayoutsError, match="no such layouts file"):
+        Layouts.load(tmp_path / "none.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(LayoutsError, match="not a layouts file"):
+        Layouts.load(tmp_path / "junk.npz")
+    np.savez(tmp_path / "short.npz", frames=cup_layouts.frames, env=cup_layouts.env[:2],
+             tasks=cup_layouts.tasks, seeds=cup_layouts.seeds)
+    with pytest.raises(LayoutsError, match="'env'"):
+        Layouts.load(tmp_path / "short.npz")
+
+
+def test_batcher_checks_the_input_size(cup_layouts: Layouts) -> None:
+    env = cup_layouts.env[:, :3].copy()
+    with pytest.raises(LayoutsError, match="64 px, the model takes 128 px"):
+        LayoutBatcher(cup_layouts, env, input_size=128)
+    img, e = LayoutBatcher(cup_layouts, env, input_size=64).batch(np.random.default_rng(0), 5)
+    assert tuple(img.shape) == (5, 3, 64, 64) and float(img.max()) <= 1.0
+    assert tuple(e.shape) == (5, 3)
+
+
+def test_cli_renders_a_file_and_names_bad_arguments(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from vlaconf.policies.vla_cli import main
+
+    out = tmp_path / "l.npz"
+    assert main(["layouts", "--tasks", "cup_on_table", "--count", "2", "--size", "64",
+                 "--out", str(out)]) == 0
+    assert "layouts=2" in capsys.readouterr().out and len(Layouts.load(out)) == 2
+    assert main(["layouts", "--tasks", "nope", "--count", "2", "--out", str(out)]) == 2
+    assert "no tasks config named 'nope'" in capsys.readouterr().err
+    assert main(["layouts", "--tasks", "cup_on_table", "--count", "0", "--out", str(out)]) == 2
+    assert "--count must be >= 1" in capsys.readouterr().err
