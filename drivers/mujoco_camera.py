@@ -47,6 +47,7 @@ from vlaconf.sim.l515_model import (
     to_z16,
 )
 from vlaconf.sim.scene import ROBOT_COLLISION_GROUP, ROBOT_VISUAL_GROUP, pose_for_render
+from vlaconf.sim.task_config import StreamConfig
 from vlaconf.sim.world import SimWorld
 
 __all__ = ["DEPTH_SCALE", "MIN_RANGE", "MujocoCamera", "to_z16"]
@@ -101,6 +102,18 @@ class MujocoCamera:
         world.add_post_step(self._capture)
         world.add_reset_hook(self._reset)
         self._reset()
+
+    @classmethod
+    def from_config(cls, world: SimWorld, name: str, cam: StreamConfig, *,
+                    realtime: bool) -> MujocoCamera:
+        """The camera a task's stream config describes (sizes, rate, latency, noise)."""
+        n = cam.noise
+        return cls(world, name, width=cam.width, height=cam.height, fps=cam.fps,
+                   depth=cam.depth, realtime=realtime,
+                   render_size=(cam.render_width, cam.render_height),
+                   latency=cam.latency_s, max_render_hz=cam.max_render_hz, detail=cam.detail,
+                   noise=NoiseModel(rgb_std=n.rgb_std, depth_std_m=n.depth_std_m,
+                                    depth_std_rel=n.depth_std_rel, dropout=n.dropout))
 
     @property
     def name(self) -> str:

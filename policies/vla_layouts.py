@@ -121,24 +121,21 @@ def render_layouts(task_name: str, seeds: Sequence[int], size: int, *,
     from vlaconf.drivers.mujoco_camera import MujocoCamera
     from vlaconf.policies.ik import PoseIK
     from vlaconf.policies.vla_data import resize
-    from vlaconf.runtime.config import LoopConfig
-    from vlaconf.runtime.sim_stack import build_sim_stack
     from vlaconf.sim.scene import SCENE_CAMERA
     from vlaconf.sim.task_config import load_task
+    from vlaconf.sim.world import SimWorld
 
     robot, task = load_robot("fr3"), load_task(task_name)
     scene = task.cameras.scene
     if not scene.enabled:
         raise LayoutsError(f"task {task.name!r} has no scene camera to render layouts with")
-    stack = build_sim_stack(robot, task, LoopConfig(), realtime=False)
+    world = SimWorld(robot.sim_asset(), task)
+    cam = MujocoCamera.from_config(world, SCENE_CAMERA, scene, realtime=False)
     ik = PoseIK(robot.build_pinocchio(), robot.tcp_frame, rest=robot.home)
     down = ik.fk(robot.home)[1]
     record = (scene.render_width, scene.render_height)  # what collect records (record_sizes)
-    cam = next(c for c in stack.cameras if c.name == SCENE_CAMERA)
-    assert isinstance(cam, MujocoCamera)
     frames = np.empty((len(seeds), size, size, 3), np.uint8)
     env = np.empty((len(seeds), SIZE), np.float32)
-    world = stack.world
     try:
         with Progress(disable=not progress) as bar:
             job = bar.add_task(f"layouts {task.name}", total=len(seeds))
@@ -151,7 +148,7 @@ def render_layouts(task_name: str, seeds: Sequence[int], size: int, *,
                 env[i] = environment_state(world.privileged_state())
                 bar.advance(job)
     finally:
-        stack.close()
+        cam.stop()
     return Layouts(frames=frames, env=env, tasks=np.full(len(seeds), task.name),
                    seeds=np.asarray(seeds, np.int64))
 

@@ -25,7 +25,6 @@ from vlaconf.runtime.clock import Clock, LockstepClock, RealtimeClock
 from vlaconf.runtime.config import LoopConfig
 from vlaconf.runtime.episode import LoopHook
 from vlaconf.runtime.sources import ConfidenceSource
-from vlaconf.sim.l515_model import NoiseModel
 from vlaconf.sim.scene import SCENE_CAMERA, WRIST_CAMERA
 from vlaconf.sim.task_config import StreamConfig, TaskConfig
 from vlaconf.sim.world import RealtimeRunner, SimWorld
@@ -105,14 +104,7 @@ def build_sim_stack(robot: RobotDescription, task: TaskConfig, loop: LoopConfig,
 
 def _camera(world: SimWorld, name: str, cam: StreamConfig,
             realtime: bool) -> MujocoCamera:
-    n = cam.noise
-    return MujocoCamera(world, name, width=cam.width, height=cam.height, fps=cam.fps,
-                        depth=cam.depth, realtime=realtime,
-                        render_size=(cam.render_width, cam.render_height),
-                        latency=cam.latency_s, max_render_hz=cam.max_render_hz,
-                        detail=cam.detail,
-                        noise=NoiseModel(rgb_std=n.rgb_std, depth_std_m=n.depth_std_m,
-                                         depth_std_rel=n.depth_std_rel, dropout=n.dropout))
+    return MujocoCamera.from_config(world, name, cam, realtime=realtime)
 
 
 def build_hooks(robot: RobotDescription, loop: LoopConfig, supervisor_config: str | None = None,
