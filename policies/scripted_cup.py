@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from vlaconf.policies.base import Observation, PolicyMetadata, PolicyOutput
-from vlaconf.policies.ik import FloatArray, PoseIK
+from vlaconf.policies.ik import FloatArray, IKError, PoseIK
 from vlaconf.policies.motion import SpeedGovernor, plan_start
 from vlaconf.sim.task_config import CupOnTableConfig
 from vlaconf.sim.world import SimWorld
@@ -211,7 +211,13 @@ class ScriptedCupExpert:
         a Cartesian step costs more joint motion), so the chunk is what the arm can follow."""
         per_row = self._dq_max * scale / self.config.control_hz
         for _ in range(4):
-            q = self._ik.solve(q_prev, start + s_next * direction, self._down)
+            try:
+                q = self._ik.solve(q_prev, start + s_next * direction, self._down)
+            except IKError:
+                # No converged pose there: beyond the hand-down reach, or stalled a few mm short
+                # (CI, HIL at 0.88x: residual 3 mm and 7 mrad ended the episode). The local
+                # step below moves towards it inside the row's speeds instead.
+                break
             ratio = float(np.max(np.abs(q - q_prev) / per_row))
             if ratio <= 1.0:
                 return q, s_next

@@ -328,3 +328,27 @@ def test_the_speed_governor_remembers_a_lagging_arm() -> None:
     assert gov.update(keeping_up) == pytest.approx(SLOW_FLOOR * GOVERNOR_RECOVER)
     gov.reset()
     assert gov.update(lagging) == pytest.approx(GOVERNOR_CUT)
+
+
+def test_rows_whose_ik_does_not_converge_take_the_local_step(
+        rig: Rig, robot: RobotDescription, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An IKError on a row (CI: 3 mm short after the solver's iterations) no longer ends the
+    episode: the row takes the local least-squares step, inside the per-row speeds, and the
+    chunk still heads for the cup."""
+    pol = rig.expert()
+    ik = pol._ik
+
+    def never(*_: object) -> np.ndarray:
+        raise IKError("stalled")
+
+    monkeypatch.setattr(ik, "solve", never)
+    q = robot.home.astype(np.float64).copy()
+    cup = np.array([0.419, 0.109, 0.045])
+    obs = Observation(q=q, dq=np.zeros(7), gripper_width=0.08, gripper_command=0.0,
+                      instruction="", step=0, timestamp=0.0, sim_state={"cup_pos": cup},
+                      commanded_q=q)
+    rows = pol.infer(obs).actions
+    per_step = robot.limits.scaled(robot.dynamics_factor).dq_max * CONTROL_DT
+    assert np.isfinite(rows).all() and np.all(np.abs(np.diff(rows[:, :7], axis=0)) <= per_step)
+    (start, _), (end, _) = ik.fk(rows[0, :7]), ik.fk(rows[-1, :7])
+    assert np.linalg.norm(cup[:2] - end[:2]) < np.linalg.norm(cup[:2] - start[:2]) - 0.02
