@@ -145,13 +145,17 @@ def chunk_kinematics(mcfg: VLAConfig, robot: str) -> TcpKinematics | None:
     return kinematics(robot)
 
 
-def _layout_batcher(cfg: TrainConfig, mcfg: VLAConfig, norm: Normaliser) -> LayoutBatcher | None:
+def _layout_batcher(cfg: TrainConfig, mcfg: VLAConfig, norm: Normaliser,
+                    tasks: list[str]) -> LayoutBatcher | None:
     if not cfg.layouts:
         return None
     if not mcfg.aux_points:
         raise ValueError("--layouts need a model with aux_points > 0 (a resumed checkpoint "
                          "without the auxiliary head cannot use them)")
     lay = Layouts.concat([Layouts.load(p) for p in cfg.layouts])
+    extra = sorted(set(lay.tasks.tolist()) - set(tasks))
+    if extra:  # their key points have no statistics in the normaliser
+        raise ValueError(f"--layouts of tasks the demos lack: {extra} (demos: {sorted(set(tasks))})")
     if norm.env_mean is None:
         raise ValueError("--layouts need demos with observation.environment_state (the "
                          "normaliser has no key-point statistics)")
@@ -191,7 +195,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
     batcher = Batcher(demos, norm, vocab, horizon=model.cfg.chunk, max_words=model.cfg.max_words,
                       shift=cfg.shift_px, space=space, aux_points=model.cfg.aux_points)
     rng = np.random.default_rng(cfg.seed + step0)
-    layouts = _layout_batcher(cfg, model.cfg, norm)
+    layouts = _layout_batcher(cfg, model.cfg, norm, demos.tasks)
     sampler = StepSampler(demos, balanced=cfg.task_balance)
     gen = torch.Generator().manual_seed(cfg.seed + step0)
     history = [*provenance.get("history", []), {"command": command, "from_step": step0}]

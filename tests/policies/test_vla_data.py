@@ -163,6 +163,10 @@ def test_layouts_add_their_key_point_loss(tmp_path: Path) -> None:
             losses[name] = float(key_point_loss(loaded.model.locate(img), env))
         assert loaded.train["layout_frames"] == (64 if name == "with" else 0)
     assert losses["with"] < 0.5 * losses["without"], losses
+    towel = replace(lay, tasks=np.full(len(lay), "fold_towel"))
+    towel.save(tmp_path / "towel.npz")
+    with pytest.raises(ValueError, match=r"tasks the demos lack: \['fold_towel'\]"):
+        train([demos], tmp_path / "t.safetensors", replace(base, layouts=(tmp_path / "towel.npz",)))
     with pytest.raises(ValueError, match="aux_points > 0"):
         train([demos], tmp_path / "x.safetensors",
               replace(base, model=TINY, layouts=(tmp_path / "lay.npz",)))
