@@ -60,6 +60,10 @@ class _Slot:
     time: float
     qpos: np.ndarray
     qvel: np.ndarray
+    # Mocap bodies (the duck task's cooker) are posed by data.mocap_pos/quat, not qpos: a
+    # copy without them drew the cooker at its default pose in every frame until 2026-12-21.
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
 
 
 class MujocoCamera:
@@ -125,7 +129,8 @@ class MujocoCamera:
         w = self._world
         if w.time + 1e-9 >= self._next_slot * self._period:
             self._slots.append(_Slot(self._base_index + self._next_slot, self._next_slot, w.time,
-                                     w.data.qpos.copy(), w.data.qvel.copy()))
+                                     w.data.qpos.copy(), w.data.qvel.copy(),
+                                     w.data.mocap_pos.copy(), w.data.mocap_quat.copy()))
             self._next_slot += 1
 
     def _reset(self) -> None:
@@ -196,7 +201,8 @@ class MujocoCamera:
             raise DriverError(f"camera {self._camera!r}: render_current is for lockstep worlds")
         w = self._world
         with w.lock:
-            slot = _Slot(-1, 0, w.time, w.data.qpos.copy(), w.data.qvel.copy())
+            slot = _Slot(-1, 0, w.time, w.data.qpos.copy(), w.data.qvel.copy(),
+                         w.data.mocap_pos.copy(), w.data.mocap_quat.copy())
         return self._render(slot)
 
     # --- rendering ----------------------------------------------------------------
@@ -220,6 +226,7 @@ class MujocoCamera:
         assert self._renderer is not None
         m, d = self._world.model, self._shadow
         d.qpos[:], d.qvel[:], d.time = slot.qpos, slot.qvel, slot.time
+        d.mocap_pos[:], d.mocap_quat[:] = slot.mocap_pos, slot.mocap_quat
         pose_for_render(m, d)
         self._renderer.update_scene(d, self._camera, scene_option=self._option)
         w, h = self._out

@@ -23,7 +23,7 @@ its scene as MJCF XML, not as an `MjSpec`). franky-sim's ground plane is moved
 down to the floor height of the in-process scene, so the table box is the
 surface the cup rests on, as there.
 
-Rendering reads a shadow `MjData`: a post-step callback copies `qpos` under a
+Rendering reads a shadow `MjData`: a post-step callback copies `qpos` and the mocap poses under a
 lock (about 1 us), the render thread (niced, so physics keeps 1.00x real time)
 runs `scene.pose_for_render` (kinematics, flex vertices, cameras) on its copy;
 rendering the live data would see torn states (franky-sim takes no lock around `mj_step`). Shadows, MSAA and
@@ -189,6 +189,7 @@ class HilServer:
         self._requests: queue.Queue[tuple[int, threading.Event]] = queue.Queue()
         self._shadow_lock = threading.Lock()
         self._shadow_qpos: np.ndarray | None = None
+        self._shadow_mocap: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 3)), np.zeros((0, 4)))
         self._shadow_time = 0.0
         self._session: zenoh.Session | None = None
         self._decls: list[Any] = []
@@ -326,8 +327,11 @@ class HilServer:
         with self._shadow_lock:
             if self._shadow_qpos is None:
                 self._shadow_qpos = d.qpos.copy()
+                self._shadow_mocap = (d.mocap_pos.copy(), d.mocap_quat.copy())
             else:
                 self._shadow_qpos[:] = d.qpos
+                self._shadow_mocap[0][:] = d.mocap_pos  # mocap bodies (the duck's cooker)
+                self._shadow_mocap[1][:] = d.mocap_quat
             self._shadow_time = float(d.time)
 
     def _publish_status(self) -> None:
@@ -366,6 +370,7 @@ class HilServer:
                 with self._shadow_lock:
                     assert self._shadow_qpos is not None
                     shadow.qpos[:] = self._shadow_qpos
+                    shadow.mocap_pos[:], shadow.mocap_quat[:] = self._shadow_mocap
                     shadow.time = self._shadow_time
                 wall = time.time()
                 pose_for_render(m, shadow)

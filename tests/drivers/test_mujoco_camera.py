@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -12,6 +13,7 @@ import vlaconf.sim  # noqa: F401  (selects MUJOCO_GL=egl before rendering)
 from vlaconf.drivers.base import Camera, DriverError, Frame, StaleFrameError
 from vlaconf.drivers.description import load_robot
 from vlaconf.drivers.mujoco_camera import DEPTH_SCALE, MIN_RANGE, MujocoCamera, to_z16
+from vlaconf.sim.duck_assets import COOKER_BODY
 from vlaconf.sim.scene import SCENE_CAMERA
 from vlaconf.sim.task_config import TaskConfig, load_task
 from vlaconf.sim.world import SimWorld
@@ -209,3 +211,27 @@ def test_a_flex_towel_is_in_the_frame() -> None:
         cam.stop()
     changed = np.abs(shown.rgb.astype(int) - hidden.rgb.astype(int)).max(axis=2) > 30
     assert changed.mean() > 0.01, f"the towel covers {changed.mean():.4f} of the frame"
+
+
+def test_a_mocap_cooker_is_drawn_where_the_task_put_it() -> None:
+    """The duck's cooker is a mocap body, posed by `mocap_pos`, which the render copy did not
+    carry: every frame drew it at its default pose (all duck demos before 2026-12-21), so
+    moving it changed no pixel. Two seeds that place it differently must render it where
+    each put it: the frames differ, and the copy's cooker is where the world's is."""
+    task = load_task("duck_into_cooker")
+    world = SimWorld(load_robot("fr3").sim_asset(), task)
+    s = task.cameras.scene
+    cam = MujocoCamera(world, SCENE_CAMERA, width=s.render_width, height=s.render_height,
+                       fps=s.fps, depth=False, realtime=False)
+    cooker = world.model.body(COOKER_BODY).id
+    try:
+        world.reset(3)
+        before = cam.render_current()
+        world.data.mocap_pos[world.model.body_mocapid[cooker]] += [0.0, 0.15, 0.0]
+        mujoco.mj_forward(world.model, world.data)
+        moved = cam.render_current()
+        np.testing.assert_allclose(cam._shadow.xpos[cooker], world.data.xpos[cooker], atol=1e-9)
+    finally:
+        cam.stop()
+    changed = np.abs(before.rgb.astype(int) - moved.rgb.astype(int)).max(axis=2) > 30
+    assert changed.mean() > 0.002, f"moving the cooker 15 cm changed {changed.mean():.4f} of the frame"

@@ -98,7 +98,9 @@ def test_scripted_episode_over_libfranka_and_zenoh(hil_server: tuple[str, str]) 
                        start_pose=robot.home, time_limit_s=30.0)
     t0 = time.perf_counter()
     try:
-        before = stack.env.sim_clock()
+        deadline = time.monotonic() + 10.0  # the first status may not have arrived yet
+        while (before := stack.env.sim_clock()) is None and time.monotonic() < deadline:
+            time.sleep(0.05)
         result = asyncio.run(loop.run_episode(spec))
         episode_pace = pace(before, stack.env.sim_clock())
         cam = stack.cameras[0]
