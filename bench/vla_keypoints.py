@@ -113,8 +113,8 @@ def main() -> None:
             opt.zero_grad(set_to_none=True)
             loss.backward()  # type: ignore[no-untyped-call]
             opt.step()
-            bar.update(job, advance=1, description=f"keypoint path loss {float(loss):.3f}")
-    print(f"keypoints_train_s={time.perf_counter() - t0:.0f} keypoints_final_loss={float(loss):.4f}")
+            bar.update(job, advance=1, description=f"keypoint path loss {float(loss.detach()):.3f}")
+    print(f"keypoints_train_s={time.perf_counter() - t0:.0f} keypoints_final_loss={float(loss.detach()):.4f}")
     model.eval()
     if lay is not None:
         report(model, norm, "train_layouts", lay.frames[::4], lay.env[::4], lay.tasks[::4])
