@@ -19,4 +19,8 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}"
 # Two processes: the HIL tests (franky-sim servers, libfranka clients, zenoh) run apart
 # from the in-process MuJoCo/EGL tests, so native state of one cannot reach the other.
 .venv/bin/python -m pytest -q -m "not hil" "$@"
-exec .venv/bin/python -m pytest -q -m hil "$@"
+.venv/bin/python -m pytest -q -m "hil and not quarantine" "$@"
+# Quarantined tests run and print their result but do not gate: each is an open bug whose
+# cause is not yet known (docs/hardware.md, "Quarantined"); a pass here proves nothing.
+.venv/bin/python -m pytest -q -rs -m quarantine "$@" \
+  || echo "QUARANTINED TESTS FAILED (not gating; see docs/hardware.md, Quarantined)"

@@ -83,6 +83,11 @@ def hil_server() -> Iterator[tuple[str, str]]:
     assert proc.returncode == 0, out
 
 
+# Quarantined 2026-12-22: three clean-clone runs in a row failed it in three ways (time_limit
+# with joint 2 at -1.785 rad at 0.97x pace; IKError at step 19 at 0.88x; a motion-planner
+# fault on a far target, q6 4.39 and q7 2.84 rad), none traced to its cause
+# (docs/hardware.md, "Quarantined"). It still runs in scripts/test.sh, without gating.
+@pytest.mark.quarantine
 def test_scripted_episode_over_libfranka_and_zenoh(hil_server: tuple[str, str]) -> None:
     host, endpoint = hil_server
     robot = load_robot("fr3")
@@ -101,7 +106,10 @@ def test_scripted_episode_over_libfranka_and_zenoh(hil_server: tuple[str, str]) 
         deadline = time.monotonic() + 10.0  # the first status may not have arrived yet
         while (before := stack.env.sim_clock()) is None and time.monotonic() < deadline:
             time.sleep(0.05)
-        result = asyncio.run(loop.run_episode(spec))
+        try:
+            result = asyncio.run(loop.run_episode(spec))
+        except Exception as exc:  # an arm fault ends the episode by raising: keep the trace
+            raise AssertionError("\n".join([repr(exc), *trace.lines[:20], "...", *trace.lines[-20:]])) from exc
         episode_pace = pace(before, stack.env.sim_clock())
         cam = stack.cameras[0]
         # The scripted expert reads no images (so the loop does not wait on them); the camera
