@@ -28,28 +28,22 @@ from rich.progress import Progress
 from vlaconf.policies.vla_data import load_demos
 from vlaconf.policies.vla_layouts import LayoutBatcher, Layouts
 from vlaconf.policies.vla_model import VLAConfig, VLAModel, key_point_loss
-from vlaconf.policies.vla_targets import ChunkSpace, Normaliser
+from vlaconf.policies.vla_targets import ChunkSpace, Normaliser, image_tensor
 from vlaconf.policies.vla_train import chunk_kinematics
-
-POINTS = {"cup_on_table": ["cup"], "duck_into_cooker": ["duck", "knob", "pot"],
-          "fold_towel": ["corner00", "corner0n", "cornern0", "cornernn"]}
-
-
-def _images(frames: npt.NDArray[np.uint8]) -> torch.Tensor:
-    return torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255.0)
+from vlaconf.sim.key_points import POINT_NAMES
 
 
 @torch.inference_mode()
 def report(model: VLAModel, norm: Normaliser, name: str, frames: npt.NDArray[np.uint8],
            env: npt.NDArray[np.float32], tasks: npt.NDArray[np.str_]) -> None:
     assert norm.env_mean is not None and norm.env_std is not None
-    pred = torch.cat([model.locate(_images(frames[i: i + 128])).float()
+    pred = torch.cat([model.locate(image_tensor(frames[i: i + 128])).float()
                       for i in range(0, len(frames), 128)]).numpy()
     pred = (pred * norm.env_std + norm.env_mean).reshape(len(frames), -1, 3)
     truth = env.reshape(len(frames), -1, 3)
     for task in sorted(set(tasks.tolist())):
         rows = tasks == task
-        for j, point in enumerate(POINTS[task]):
+        for j, point in enumerate(POINT_NAMES[task]):
             t = truth[rows, j]
             err = np.median(np.linalg.norm(pred[rows, j] - t, axis=1)) * 100
             spread = np.median(np.linalg.norm(t - t.mean(0), axis=1)) * 100
@@ -106,7 +100,7 @@ def main() -> None:
                 if not a.no_train_demos:
                     idx = rng.integers(0, len(demos), a.batch)
                     env = torch.from_numpy(norm.norm_env(demos.env[idx]))
-                    loss = loss + key_point_loss(model.locate(_images(demos.frames[idx])), env)
+                    loss = loss + key_point_loss(model.locate(image_tensor(demos.frames[idx])), env)
                 if layer is not None:
                     img, env = layer.batch(rng, a.batch)
                     loss = loss + key_point_loss(model.locate(img), env)

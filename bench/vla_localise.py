@@ -22,9 +22,7 @@ from vlaconf.policies.vla_checkpoint import load
 from vlaconf.policies.vla_data import load_demos
 from vlaconf.policies.vla_targets import Batcher, ChunkSpace
 from vlaconf.policies.vla_train import chunk_kinematics
-
-POINTS = {"cup_on_table": ["cup"], "duck_into_cooker": ["duck", "knob", "pot"],
-          "fold_towel": ["corner00", "corner0n", "cornern0", "cornernn"]}
+from vlaconf.sim.key_points import POINT_NAMES
 
 
 @torch.inference_mode()
@@ -70,7 +68,7 @@ def main() -> None:
     for task in sorted(set(tasks)):
         rows = tasks == task
         medians = []
-        for j, name in enumerate(POINTS.get(task, [])):
+        for j, name in enumerate(POINT_NAMES.get(task, ())):
             err = np.linalg.norm(pred[rows, j] - truth[rows, j], axis=1)
             err = err[np.isfinite(err)]
             if len(err):

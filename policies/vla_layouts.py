@@ -169,6 +169,7 @@ class LayoutBatcher:
     def batch(self, rng: np.random.Generator, n: int) -> tuple[Any, Any]:
         import torch
 
+        from vlaconf.policies.vla_targets import image_tensor
+
         idx = rng.integers(0, len(self.frames), size=n)
-        img = torch.from_numpy(self.frames[idx]).permute(0, 3, 1, 2).float().div_(255.0)
-        return img, torch.from_numpy(self.env[idx])
+        return image_tensor(self.frames[idx]), torch.from_numpy(self.env[idx])

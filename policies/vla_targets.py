@@ -148,6 +148,11 @@ class Normaliser:
         return np.clip(joints, self.action_low, self.action_high)
 
 
+def image_tensor(frames: npt.NDArray[np.uint8]) -> torch.Tensor:
+    """(B, S, S, 3) uint8 frames -> (B, 3, S, S) float in [0, 1], the model's image input."""
+    return torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255.0)
+
+
 class Batcher:
     """Turns step indices into model tensors (see `VLAModel.loss` for the shapes)."""
 
@@ -174,7 +179,7 @@ class Batcher:
             img = np.stack([p[y: y + n, x: x + n] for p, (y, x) in zip(padded, off, strict=True)])
         ins = d.instruction[idx]
         out = {
-            "image": torch.from_numpy(img).permute(0, 3, 1, 2).float().div_(255.0),
+            "image": image_tensor(img),
             "words": torch.from_numpy(self.words[ins]),
             "word_mask": torch.from_numpy(self.word_mask[ins]),
             "state": torch.from_numpy(self.norm.norm_state(self.space.state[idx])),

@@ -18,6 +18,9 @@ import numpy as np
 import numpy.typing as npt
 
 MAX_POINTS = 4
+# Each task's points by name, in the order they fill the vector (the list above).
+POINT_NAMES = {"cup_on_table": ("cup",), "duck_into_cooker": ("duck", "knob", "pot"),
+               "fold_towel": ("corner00", "corner0n", "cornern0", "cornernn")}
 SIZE = 3 * MAX_POINTS
 # Privileged-state keys in the order they fill the vector; each holds (3,) or (k, 3).
 _FIELDS = ("cup_pos", "duck_pos", "knob_pos", "pot_pos", "towel_corners")

@@ -266,3 +266,13 @@ def test_pose_for_render_places_the_flex_vertices_as_forward_does() -> None:
     pose_for_render(world.model, copy)
     np.testing.assert_allclose(copy.flexvert_xpos, world.data.flexvert_xpos, atol=1e-9)
     np.testing.assert_allclose(copy.cam_xpos, world.data.cam_xpos, atol=1e-9)
+
+
+@pytest.mark.parametrize("task_name", ["cup_on_table", "duck_into_cooker", "fold_towel"])
+def test_point_names_match_the_key_points_a_task_fills(task_name: str) -> None:
+    from vlaconf.sim.key_points import POINT_NAMES, environment_state
+
+    world = SimWorld(load_robot("fr3").sim_asset(), load_task(task_name))
+    world.reset(0)
+    filled = np.isfinite(environment_state(world.privileged_state()).reshape(-1, 3)).all(1)
+    assert int(filled.sum()) == len(POINT_NAMES[task_name]) and filled[: len(POINT_NAMES[task_name])].all()
