@@ -235,3 +235,15 @@ def test_a_mocap_cooker_is_drawn_where_the_task_put_it() -> None:
         cam.stop()
     changed = np.abs(before.rgb.astype(int) - moved.rgb.astype(int)).max(axis=2) > 30
     assert changed.mean() > 0.002, f"moving the cooker 15 cm changed {changed.mean():.4f} of the frame"
+
+
+def test_render_current_is_refused_on_a_realtime_camera(world: SimWorld) -> None:
+    """A realtime camera renders on its own thread at its own cadence; a frame rendered beside
+    that, of a state nobody holds still, would be a frame of no defined time."""
+    cam = MujocoCamera(world, SCENE_CAMERA, width=32, height=24, fps=5.0, depth=False,
+                       realtime=True)
+    try:
+        with pytest.raises(DriverError, match="render_current is for lockstep worlds"):
+            cam.render_current()
+    finally:
+        cam.stop()

@@ -23,6 +23,7 @@ from vlaconf.runtime.config import load_loop_config
 from vlaconf.runtime.episode import Command, EpisodeResult, EpisodeSpec
 from vlaconf.runtime.hw_stack import HilEnvironment, build_hw_policy, build_hw_stack
 from vlaconf.runtime.loop import ControlLoop
+from vlaconf.runtime.sim_stack import build_hooks
 from vlaconf.sim.task_config import load_task
 
 from .pace import pace, skip_unless_judged
@@ -97,8 +98,11 @@ def test_scripted_episode_over_libfranka_and_zenoh(hil_server: tuple[str, str]) 
     assert isinstance(stack.env, HilEnvironment)
     policy = build_hw_policy("scripted", robot, task)
     trace = ChunkTrace(robot, policy)
+    # The hooks `vlaconf-deploy` runs (the safety filter last), so every command the server gets
+    # passed the limits a deployment enforces; the trace only reads.
+    hooks = [trace, *build_hooks(robot, loop_cfg)]
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=policy,
-                       clock=stack.clock, env=stack.env, config=loop_cfg, hooks=[trace])
+                       clock=stack.clock, env=stack.env, config=loop_cfg, hooks=hooks)
     spec = EpisodeSpec(index=0, seed=3, task=task.name, instruction=task.instruction,
                        start_pose=robot.home, time_limit_s=30.0)
     t0 = time.perf_counter()
