@@ -1,16 +1,21 @@
-"""Built-in VLA: one training step on CPU, per attention backend, measured in the same run.
+"""Built-in VLA: one training step on CPU, per attention backend and per precision, measured
+in the same run.
 
     python bench/vla_train.py [--steps 15] [--threads 1] [--batch 64] [--rounds 3]
+                              [--dilations 1 2 4 8]
 
-One step = the default model's loss on a batch of the training shapes (128 px image, 16
-words, the tcp_delta proprio, a 16-row chunk, key points; bf16 autocast, 4 flow samples as
-`TrainConfig`), backward, gradient clip and AdamW. Random data: the cost does not depend
-on the values. The backends alternate in `--rounds` rounds of `--steps` steps (after a
-warm-up step each), so load from other jobs falls on both alike.
+One step = the model's loss on a batch of the training shapes (128 px image, 16 words, the
+tcp_delta proprio, a 16-row chunk, key points; 4 flow samples as `TrainConfig`), backward,
+gradient clip and AdamW; the default `VLAConfig`, or its keypoint stem with `--dilations`.
+Random data: the cost does not depend on the values. The variants alternate in `--rounds`
+rounds of `--steps` steps (after a warm-up step each), so load from other jobs falls on all
+alike.
 
-Prints `vla_train_step_ms_<backend>=<median ms>` for `default` (torch's SDPA dispatch; on
-CPU its fused flash kernel) and `math` (`SDPBackend.MATH`), and
-`vla_train_math_speedup=<default / math>`; `TrainConfig.attention` picks the backend.
+Prints `vla_train_step_ms_<backend>_<precision>=<median ms>` for the backends `default`
+(torch's SDPA dispatch; on CPU its fused flash kernel) and `math` (`SDPBackend.MATH`) in
+bf16 autocast, and `math` in fp32; `vla_train_math_speedup=<default / math>` (bf16),
+`vla_train_bf16_speedup=<fp32 / bf16>` (math) and `native_bf16=<0|1>` (what
+`TrainConfig(bf16=None)` picks on this CPU). `TrainConfig.attention` picks the backend.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ import time
 import torch
 
 from vlaconf.policies.vla_model import VLAConfig, VLAModel
-from vlaconf.policies.vla_train import attention_context
+from vlaconf.policies.vla_train import attention_context, native_bf16
 
 
 def batch(cfg: VLAConfig, b: int) -> dict[str, torch.Tensor]:
@@ -37,9 +42,9 @@ def batch(cfg: VLAConfig, b: int) -> dict[str, torch.Tensor]:
 
 
 def step_ms(model: VLAModel, opt: torch.optim.Optimizer, data: dict[str, torch.Tensor],
-            backend: str) -> float:
+            backend: str, bf16: bool) -> float:
     t0 = time.perf_counter()
-    with attention_context(backend), torch.autocast("cpu", dtype=torch.bfloat16):
+    with attention_context(backend), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         loss = model.loss(data["image"], data["words"], data["word_mask"], data["state"],
                           data["actions"], data["action_valid"], flow_samples=4, env=data["env"])
     opt.zero_grad(set_to_none=True)
@@ -56,24 +61,30 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--dilations", type=int, nargs="+", default=None,
+                   help="the keypoint stem's dilations (VLAConfig.keypoint_dilations)")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    cfg = VLAConfig()
+    cfg = VLAConfig() if a.dilations is None else VLAConfig(keypoint_dilations=tuple(a.dilations))
     model = VLAModel(cfg).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     data = batch(cfg, a.batch)
-    times: dict[str, list[float]] = {"default": [], "math": []}
+    variants = {("default", True): "default_bf16", ("math", True): "math_bf16",
+                ("math", False): "math_fp32"}
+    times: dict[str, list[float]] = {name: [] for name in variants.values()}
     for _ in range(a.rounds):
-        for backend, out in times.items():
-            step_ms(model, opt, data, backend)  # warm-up: first call per backend
-            out += [step_ms(model, opt, data, backend) for _ in range(a.steps)]
+        for (backend, bf16), name in variants.items():
+            step_ms(model, opt, data, backend, bf16)  # warm-up: first call per variant
+            times[name] += [step_ms(model, opt, data, backend, bf16) for _ in range(a.steps)]
     med = {k: statistics.median(v) for k, v in times.items()}
     for k, v in med.items():
         print(f"vla_train_step_ms_{k}={v:.1f}")
-    print(f"vla_train_math_speedup={med['default'] / med['math']:.3f}")
-    print(f"# {a.rounds} rounds x {a.steps} steps per backend, batch {a.batch}, "
-          f"{a.threads} thread(s), bf16 autocast, default VLAConfig")
+    print(f"vla_train_math_speedup={med['default_bf16'] / med['math_bf16']:.3f}")
+    print(f"vla_train_bf16_speedup={med['math_fp32'] / med['math_bf16']:.3f}")
+    print(f"native_bf16={int(native_bf16())}")
+    print(f"# {a.rounds} rounds x {a.steps} steps per variant, batch {a.batch}, "
+          f"{a.threads} thread(s), keypoint dilations {cfg.keypoint_dilations}")
 
 
 if __name__ == "__main__":

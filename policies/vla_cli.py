@@ -1,7 +1,7 @@
 """`vlaconf-policy`: train and inspect the built-in VLA.
 
     python -m vlaconf.policies.vla_cli train --demos DIR [DIR ...] --out CKPT [--minutes M]
-        [--resume] [--seed S] [--batch B] [--no-bf16] [--max-steps N] [--threads T]
+        [--resume] [--seed S] [--batch B] [--bf16 | --no-bf16] [--max-steps N] [--threads T]
         [--layouts FILE ...] [--layout-batch B]
     python -m vlaconf.policies.vla_cli layouts --tasks T [T ...] --count N --out FILE [--seed S]
         [--size PX]    (rendered scene layouts for the key-point loss, vla_layouts.py)
@@ -43,7 +43,10 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--batch", type=int, default=64)
     t.add_argument("--lr", type=float, default=6e-4, help="peak AdamW learning rate")
-    t.add_argument("--no-bf16", action="store_true", help="train in fp32")
+    prec = t.add_mutually_exclusive_group()
+    prec.add_argument("--bf16", dest="bf16", action="store_true", default=None,
+                      help="bf16 autocast (default: where the CPU has native bf16)")
+    prec.add_argument("--no-bf16", dest="bf16", action="store_false", help="train in fp32")
     t.add_argument("--tap-layer", type=int, default=None, help="trunk layer of the FeatureTap")
     t.add_argument("--max-episodes", type=int, default=None, help="use at most N episodes")
     t.add_argument("--no-task-balance", action="store_true",
@@ -145,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.threads is not None:
             torch.set_num_threads(args.threads)
         cfg = TrainConfig(minutes=args.minutes, max_steps=args.max_steps, batch=args.batch,
-                          lr=args.lr, bf16=not args.no_bf16, seed=args.seed,
+                          lr=args.lr, bf16=args.bf16, seed=args.seed,
                           max_episodes=args.max_episodes, task_balance=not args.no_task_balance,
                           model=_model_config(args))
         if args.flow_samples is not None:

@@ -184,6 +184,13 @@ def _time_embedding(t: Tensor, dim: int) -> Tensor:
     return torch.cat([ang.sin(), ang.cos()], dim=-1)
 
 
+def _nhwc(x: Tensor) -> Tensor:
+    """The conv stems run channels-last: oneDNN's CPU convs take it without reordering, and
+    the dilated keypoint stem's forward and backward ran in half the time (1037 -> 494 ms for
+    96 frames at 128 px on two AVX2 cores, 2026-12-23); the values are the same."""
+    return x.contiguous(memory_format=torch.channels_last)
+
+
 def _dilated(ch: int, dilation: int) -> list[nn.Module]:
     """A 3 x 3 conv keeping the map's size, then GroupNorm and GELU."""
     return [nn.Conv2d(ch, ch, 3, padding=dilation, dilation=dilation), nn.GroupNorm(4, ch), nn.GELU()]
@@ -264,7 +271,7 @@ class VLAModel(nn.Module):
         tokens_in = x_in
         if cfg.keypoint_image:
             tokens_in = nn.functional.avg_pool2d(x_in, cfg.keypoint_image // cfg.image_size)
-        fine = self.stem_fine(tokens_in)
+        fine = self.stem_fine(_nhwc(tokens_in))
         v = self.stem(fine).flatten(2).transpose(1, 2) + self.visual_pos
         w = self.word_emb(words) + self.word_pos[:, : words.shape[1]]
         p = self.proprio(state)[:, None, :]
@@ -284,8 +291,8 @@ class VLAModel(nn.Module):
         xy = None
         if self.cfg.keypoints:
             assert self.keypoint_proj is not None
-            xy = self._keypoint_xy(self.keypoint_stem(x_in) if self.keypoint_stem is not None
-                                   else fine)
+            xy = self._keypoint_xy(self.keypoint_stem(_nhwc(x_in))
+                                   if self.keypoint_stem is not None else fine)
             parts.append(self.keypoint_proj(xy.to(fine.dtype)).to(x.dtype))
         points = self.aux_head(xy) if self.aux_head is not None and xy is not None else None
         if cfg.aux_in_context and points is not None:
@@ -302,7 +309,8 @@ class VLAModel(nn.Module):
         if self.aux_head is None:
             raise ValueError("locate needs a model with aux_points > 0")
         x_in = image * 2.0 - 1.0  # without keypoint_image the input is the token stem's size
-        feat = self.keypoint_stem(x_in) if self.keypoint_stem is not None else self.stem_fine(x_in)
+        stem = self.keypoint_stem if self.keypoint_stem is not None else self.stem_fine
+        feat = stem(_nhwc(x_in))
         out: Tensor = self.aux_head(self._keypoint_xy(feat))
         return out
 

@@ -1,7 +1,7 @@
 """Training loop of the built-in VLA: time-bounded behaviour cloning with flow matching.
 
 AdamW (linear warm-up, then cosine decay over the budget), gradient clipping at 1,
-optional bf16 autocast on CPU (FACTS.md: about 1.9x the fp32 rate on this CPU). A
+optional bf16 autocast on CPU, on by default where the CPU has native bf16 (`native_bf16`). A
 checkpoint plus its training state (`vla_checkpoint`) is written every `save_every_s`
 and at the end, so `resume=True` continues an interrupted or extended run.
 """
@@ -40,10 +40,18 @@ def attention_context(backend: str) -> contextlib.AbstractContextManager[None]:
     return sdpa_kernel(SDPBackend.MATH)
 
 
+def native_bf16() -> bool:
+    """Whether this CPU has bf16 arithmetic (AVX512-BF16 or AMX tiles), as torch sees it."""
+    import torch
+
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
+
+
 @dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     """minutes: wall-clock budget [min] (None = until max_steps); batch: samples per step;
-    lr: peak AdamW learning rate; bf16: autocast on CPU; record_size: (W, H) the demo
+    lr: peak AdamW learning rate; bf16: autocast on CPU (None: where native); record_size: (W, H) the demo
     frames were recorded at (only used for inference-time resizing)."""
 
     minutes: float | None = 20.0
@@ -57,7 +65,10 @@ class TrainConfig:
     shift_px: int = 0
     weight_decay: float = 1e-4
     warmup_steps: int = 100
-    bf16: bool = True
+    # bf16 autocast; None: on where the CPU computes bf16 natively (`native_bf16`). Without
+    # AVX512-BF16 or AMX oneDNN emulates it: on two AVX2 cores a keypoint-stem step took
+    # 15.2 s against 0.88 s in fp32 (2026-12-23); with AVX512-BF16 autocast ran 1.9x fp32.
+    bf16: bool | None = None
     # (noise, t) draws per sample on one trunk pass: the MLP head costs a few per cent of
     # the trunk, so 4 draws give the head 4x the flow-matching signal at ~10 % more time.
     flow_samples: int = 4
@@ -86,6 +97,8 @@ class TrainConfig:
     model: VLAConfig = field(default_factory=VLAConfig)
 
     def __post_init__(self) -> None:
+        if self.bf16 is None:  # resolved once, so the checkpoint records what ran
+            object.__setattr__(self, "bf16", native_bf16())
         if self.layouts and self.layout_batch < 1:
             raise ValueError(f"TrainConfig.layout_batch must be >= 1 with layouts, got {self.layout_batch}")
         if self.attention not in ATTENTION:
@@ -241,7 +254,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
             for g in opt.param_groups:
                 g["lr"] = _lr(step, cfg, frac)
             with (attention_context(cfg.attention),
-                  torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16)):
+                  torch.autocast("cpu", dtype=torch.bfloat16, enabled=bool(cfg.bf16))):
                 loss = model.loss(b["image"], b["words"], b["word_mask"], b["state"],
                                   b["actions"], b["action_valid"], generator=gen,
                                   flow_samples=cfg.flow_samples, env=b.get("env"),
