@@ -29,7 +29,7 @@ from vlaconf.policies.vla_data import load_demos
 from vlaconf.policies.vla_layouts import LayoutBatcher, Layouts
 from vlaconf.policies.vla_model import VLAConfig, VLAModel, key_point_loss
 from vlaconf.policies.vla_targets import ChunkSpace, Normaliser, image_tensor
-from vlaconf.policies.vla_train import chunk_kinematics
+from vlaconf.policies.vla_train import chunk_kinematics, native_bf16
 from vlaconf.sim.key_points import POINT_NAMES
 
 
@@ -96,7 +96,7 @@ def main() -> None:
         job = bar.add_task("keypoint path", total=a.steps)
         for _ in range(a.steps):
             loss = torch.zeros(())
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=native_bf16()):
                 if not a.no_train_demos:
                     idx = rng.integers(0, len(demos), a.batch)
                     env = torch.from_numpy(norm.norm_env(demos.env[idx]))
