@@ -34,7 +34,7 @@ class BuiltinVLA:
     gripper_threshold: closure above it is sent as 1 (closed), else 0 (None = as sampled);
     noise_scale: the flow's starting noise (1 = as trained; 0 = from the origin, the same
     chunk for the same observation). 0 by default: on the cup it gave 4/20 against 0/20 at 1
-    (DAgger round 2) and 6/20 against 2/20 at 0.5 (round 4), docs/policy.md."""
+    (DAgger round 2) and 6/20 against 2/20 at 0.5 (round 4), docs/policy_runs.md."""
 
     def __init__(self, checkpoint: str | Path | VLACheckpoint, *, flow_steps: int = 10,
                  threads: int | None = None, gripper_threshold: float | None = 0.5,
