@@ -1,11 +1,12 @@
-"""The training step sampler: task-balanced draws against uniform ones."""
+"""The training step sampler (task-balanced draws against uniform ones) and the precision choice."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from vlaconf.policies.vla_cli import _parser
 from vlaconf.policies.vla_data import DemoSet
-from vlaconf.policies.vla_train import StepSampler
+from vlaconf.policies.vla_train import StepSampler, TrainConfig, native_bf16
 
 
 def demos(lengths: list[int], tasks: list[str]) -> DemoSet:
@@ -39,3 +40,14 @@ def test_one_task_is_never_balanced() -> None:
     s = StepSampler(demos([30, 20], ["cup_on_table"] * 2), balanced=True)
     assert not s.balanced and s.tasks == ["cup_on_table"]
     assert [len(g) for g in s.groups] == [50]
+
+
+def test_bf16_follows_the_cpu_unless_asked() -> None:
+    """Emulated bf16 ran 17x slower than fp32 on an AVX2 CPU: the default asks the CPU, and
+    the choice is resolved once so the checkpoint records what ran."""
+    assert TrainConfig().bf16 is native_bf16()
+    assert TrainConfig(bf16=True).bf16 is True and TrainConfig(bf16=False).bf16 is False
+    base = ["train", "--demos", "d", "--out", "o.safetensors"]
+    assert _parser().parse_args(base).bf16 is None
+    assert _parser().parse_args([*base, "--bf16"]).bf16 is True
+    assert _parser().parse_args([*base, "--no-bf16"]).bf16 is False
