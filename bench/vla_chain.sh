@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The built-in VLA's multi-task run from nothing (docs/policy.md, "After the cooker fix"):
+# The built-in VLA's multi-task run from nothing (docs/policy_runs.md, "After the cooker fix"):
 # plain and noise-injected (DART) demos of the three tasks, rendered layouts for the keypoint
 # path, one training run inside the issue's 60 minutes, the localisation on held-out demos and
 # the closed-loop success over seeded standard-suite episodes.
@@ -8,7 +8,7 @@
 #
 # MINUTES (default 50) is the training budget; EPISODES (default 20) the benchmark's seeds
 # (0..EPISODES-1) per task. The demo counts are CUP_PLAIN, CUP_DART, DUCK_PLAIN, DUCK_DART,
-# TOWEL_PLAIN, TOWEL_DART (defaults below, the 2026-12-21 run's), the layouts per task LAYOUTS
+# TOWEL_PLAIN, TOWEL_DART (defaults below, the 2026-12-21 and 12-23 runs'), the layouts per task LAYOUTS
 # (default 600). A finished stage leaves OUT.done and is skipped when the chain runs again; a
 # stopped collection starts again, a stopped training resumes (`vlaconf-policy train --resume`,
 # a fresh cosine schedule over the budget given).
@@ -22,7 +22,7 @@ declare -A SHORT=([cup_on_table]=cup [duck_into_cooker]=duck [fold_towel]=towel)
 declare -A PLAIN=([cup]=${CUP_PLAIN:-150} [duck]=${DUCK_PLAIN:-40} [towel]=${TOWEL_PLAIN:-40})
 declare -A DART=([cup]=${CUP_DART:-210} [duck]=${DUCK_DART:-130} [towel]=${TOWEL_DART:-160})
 # Joint-offset std [rad] of the DART demos: each task's largest that keeps nearly every
-# episode successful (docs/policy.md, "Noise-injected demos").
+# episode successful (docs/policy_runs.md, "Noise-injected demos").
 declare -A NOISE=([cup]=0.010 [duck]=0.008 [towel]=0.003)
 mkdir -p "$W"
 
