@@ -66,8 +66,8 @@ class TrainConfig:
     weight_decay: float = 1e-4
     warmup_steps: int = 100
     # bf16 autocast; None: on where the CPU computes bf16 natively (`native_bf16`). Without
-    # AVX512-BF16 or AMX oneDNN emulates it: on two AVX2 cores a keypoint-stem step took
-    # 15.2 s against 0.88 s in fp32 (2026-12-23); with AVX512-BF16 autocast ran 1.9x fp32.
+    # AVX512-BF16 or AMX oneDNN emulates it: on two AVX2 cores a step took 7.7 s against
+    # 0.68 s in fp32 (bench/vla_train.py, 2026-12-23); with AVX512-BF16 it ran 1.9x fp32.
     bf16: bool | None = None
     # (noise, t) draws per sample on one trunk pass: the MLP head costs a few per cent of
     # the trunk, so 4 draws give the head 4x the flow-matching signal at ~10 % more time.
