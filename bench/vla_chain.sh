@@ -8,9 +8,9 @@
 #
 # MINUTES (default 50) is the training budget; EPISODES (default 20) the benchmark's seeds
 # (0..EPISODES-1) per task. The demo counts are CUP_PLAIN, CUP_DART, DUCK_PLAIN, DUCK_DART,
-# TOWEL_PLAIN, TOWEL_DART (defaults below, the 2026-12-21 and 12-23 runs'), the layouts per task LAYOUTS
-# (default 600). A finished stage leaves OUT.done and is skipped when the chain runs again; a
-# stopped collection starts again, a stopped training resumes (`vlaconf-policy train --resume`,
+# TOWEL_PLAIN, TOWEL_DART (defaults below, the 2026-12-21 and 12-23 runs'), the layouts per
+# task LAYOUTS (default 600). A finished stage leaves OUT.done and is skipped when the chain runs again; a
+# stopped collection goes on from the seeds it has recorded, a stopped training resumes (`vlaconf-policy train --resume`,
 # a fresh cosine schedule over the budget given).
 # Set PY (default .venv/bin/python) and BIN (.venv/bin).
 set -euo pipefail
@@ -28,9 +28,9 @@ mkdir -p "$W"
 
 collect() {  # TASK OUT EPISODES SEED [NOISE]
     [ "$3" -gt 0 ] || return 0
-    # info.json is written when a recording starts: a stage marks its end with a file of its own
+    # info.json is written when a recording starts: a stage marks its end with a file of its own.
+    # A stopped one is run again into the same directory: collect skips the seeds it holds.
     [ -f "$2.done" ] && { echo "have $2"; return 0; }
-    rm -rf "$2"  # a stopped collection's partial recording
     $BIN/vlaconf-sim collect --task "$1" --episodes "$3" --seed "$4" --out "$2" --workers 2 \
         ${5:+--noise "$5"}
     touch "$2.done"

@@ -91,12 +91,13 @@ def main() -> None:
               *model.aux_head.parameters()]
     opt = torch.optim.AdamW(params, lr=1e-3)
     rng = np.random.default_rng(a.seed)
+    bf16 = native_bf16()  # as training decides it
     t0 = time.perf_counter()
     with Progress() as bar:
         job = bar.add_task("keypoint path", total=a.steps)
         for _ in range(a.steps):
             loss = torch.zeros(())
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=native_bf16()):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 if not a.no_train_demos:
                     idx = rng.integers(0, len(demos), a.batch)
                     env = torch.from_numpy(norm.norm_env(demos.env[idx]))

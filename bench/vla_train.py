@@ -16,6 +16,8 @@ Prints `vla_train_step_ms_<backend>_<precision>=<median ms>` for the backends `d
 bf16 autocast, and `math` in fp32; `vla_train_math_speedup=<default / math>` (bf16),
 `vla_train_bf16_speedup=<fp32 / bf16>` (math) and `native_bf16=<0|1>` (what
 `TrainConfig(bf16=None)` picks on this CPU). `TrainConfig.attention` picks the backend.
+Where the CPU has no native bf16 a bf16 step is about 10x an fp32 one (docs/benchmarks.md):
+`--rounds 1 --steps 2` keeps the run to a few minutes there.
 """
 
 from __future__ import annotations

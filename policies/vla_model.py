@@ -187,7 +187,8 @@ def _time_embedding(t: Tensor, dim: int) -> Tensor:
 def _nhwc(x: Tensor) -> Tensor:
     """The conv stems run channels-last: oneDNN's CPU convs take it without reordering, and
     the dilated keypoint stem's forward and backward ran in half the time (1037 -> 494 ms for
-    96 frames at 128 px on two AVX2 cores, 2026-12-23); the values are the same."""
+    96 frames at 128 px on two AVX2 cores, 2026-12-23); the values are the same up to
+    float rounding."""
     return x.contiguous(memory_format=torch.channels_last)
 
 

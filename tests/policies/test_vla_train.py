@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from vlaconf.policies import vla_train
 from vlaconf.policies.vla_cli import _parser
 from vlaconf.policies.vla_data import DemoSet
 from vlaconf.policies.vla_train import StepSampler, TrainConfig, native_bf16
@@ -42,12 +44,17 @@ def test_one_task_is_never_balanced() -> None:
     assert [len(g) for g in s.groups] == [50]
 
 
-def test_bf16_follows_the_cpu_unless_asked() -> None:
-    """Emulated bf16 ran 17x slower than fp32 on an AVX2 CPU: the default asks the CPU, and
+def test_bf16_follows_the_cpu_unless_asked(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Emulated bf16 ran 11x slower than fp32 on an AVX2 CPU: the default asks the CPU, and
     the choice is resolved once so the checkpoint records what ran."""
-    assert TrainConfig().bf16 is native_bf16()
-    assert TrainConfig(bf16=True).bf16 is True and TrainConfig(bf16=False).bf16 is False
+    assert isinstance(native_bf16(), bool)
+    for cpu_has_it in (True, False):
+        monkeypatch.setattr(vla_train, "native_bf16", lambda v=cpu_has_it: v)
+        assert TrainConfig().bf16 is cpu_has_it
+        assert TrainConfig(bf16=True).bf16 is True and TrainConfig(bf16=False).bf16 is False
     base = ["train", "--demos", "d", "--out", "o.safetensors"]
     assert _parser().parse_args(base).bf16 is None
     assert _parser().parse_args([*base, "--bf16"]).bf16 is True
     assert _parser().parse_args([*base, "--no-bf16"]).bf16 is False
+    with pytest.raises(SystemExit):  # not both
+        _parser().parse_args([*base, "--bf16", "--no-bf16"])
