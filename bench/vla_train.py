@@ -2,12 +2,14 @@
 in the same run.
 
     python bench/vla_train.py [--steps 15] [--threads 1] [--batch 64] [--rounds 3]
-                              [--dilations 1 2 4 8]
+                              [--dilations 1 2 4 8] [--layouts 32] [--profile]
 
 One step = the model's loss on a batch of the training shapes (128 px image, 16 words, the
 tcp_delta proprio, a 16-row chunk, key points; 4 flow samples as `TrainConfig`), backward,
 gradient clip and AdamW; the default `VLAConfig`, or its keypoint stem with `--dilations`.
-Random data: the cost does not depend on the values. The variants alternate in `--rounds`
+`--layouts N` adds the key-point loss of N rendered-layout frames through the keypoint path
+(`VLAModel.locate`), as `vlaconf-policy train --layouts` does (`TrainConfig.layout_batch`
+is 32). Random data: the cost does not depend on the values. The variants alternate in `--rounds`
 rounds of `--steps` steps (after a warm-up step each), so load from other jobs falls on all
 alike.
 
@@ -18,6 +20,11 @@ bf16 autocast, and `math` in fp32; `vla_train_math_speedup=<default / math>` (bf
 `TrainConfig(bf16=None)` picks on this CPU). `TrainConfig.attention` picks the backend.
 Where the CPU has no native bf16 a bf16 step is about 10x an fp32 one (docs/benchmarks.md):
 `--rounds 1 --steps 2` keeps the run to a few minutes there.
+
+`--profile` instead runs `--steps` steps of the variant training would pick on this CPU
+(`math`, bf16 only where native) under torch.profiler and prints where a step goes:
+`vla_train_profile_step_ms=<ms>` and, per operator by self CPU time,
+`vla_train_op_ms_<op>=<ms per step>` with its share of the step.
 """
 
 from __future__ import annotations
@@ -28,13 +35,15 @@ import time
 
 import torch
 
-from vlaconf.policies.vla_model import VLAConfig, VLAModel
+from vlaconf.policies.vla_model import VLAConfig, VLAModel, key_point_loss
 from vlaconf.policies.vla_train import attention_context, native_bf16
 
 
-def batch(cfg: VLAConfig, b: int) -> dict[str, torch.Tensor]:
+def batch(cfg: VLAConfig, b: int, layouts: int = 0) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
-    return {"image": torch.rand(b, 3, cfg.input_size, cfg.input_size, generator=g),
+    extra = {"layout_image": torch.rand(layouts, 3, cfg.input_size, cfg.input_size, generator=g),
+             "layout_env": torch.randn(layouts, 3 * cfg.aux_points, generator=g)} if layouts else {}
+    return {**extra, "image": torch.rand(b, 3, cfg.input_size, cfg.input_size, generator=g),
             "words": torch.randint(0, cfg.vocab_size, (b, cfg.max_words), generator=g),
             "word_mask": torch.arange(cfg.max_words)[None].expand(b, -1) < 9,
             "state": torch.randn(b, cfg.state_dim, generator=g),
@@ -49,6 +58,8 @@ def step_ms(model: VLAModel, opt: torch.optim.Optimizer, data: dict[str, torch.T
     with attention_context(backend), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         loss = model.loss(data["image"], data["words"], data["word_mask"], data["state"],
                           data["actions"], data["action_valid"], flow_samples=4, env=data["env"])
+        if "layout_image" in data:
+            loss = loss + key_point_loss(model.locate(data["layout_image"]), data["layout_env"])
     opt.zero_grad(set_to_none=True)
     loss.backward()  # type: ignore[no-untyped-call]  # the forward's kernel picks its backward
     torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -65,13 +76,20 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--dilations", type=int, nargs="+", default=None,
                    help="the keypoint stem's dilations (VLAConfig.keypoint_dilations)")
+    p.add_argument("--layouts", type=int, default=0,
+                   help="layout frames per step through the keypoint path (training's --layouts: 32)")
+    p.add_argument("--profile", action="store_true",
+                   help="profile the variant training picks here instead of timing all three")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     cfg = VLAConfig() if a.dilations is None else VLAConfig(keypoint_dilations=tuple(a.dilations))
     model = VLAModel(cfg).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    data = batch(cfg, a.batch)
+    data = batch(cfg, a.batch, a.layouts)
+    if a.profile:
+        profile(model, opt, data, a.steps)
+        return
     variants = {("default", True): "default_bf16", ("math", True): "math_bf16",
                 ("math", False): "math_fp32"}
     times: dict[str, list[float]] = {name: [] for name in variants.values()}
@@ -86,7 +104,32 @@ def main() -> None:
     print(f"vla_train_bf16_speedup={med['math_fp32'] / med['math_bf16']:.3f}")
     print(f"native_bf16={int(native_bf16())}")
     print(f"# {a.rounds} rounds x {a.steps} steps per variant, batch {a.batch}, "
-          f"{a.threads} thread(s), keypoint dilations {cfg.keypoint_dilations}")
+          f"{a.threads} thread(s), keypoint dilations {cfg.keypoint_dilations}, "
+          f"{a.layouts} layout frames")
+
+
+def profile(model: VLAModel, opt: torch.optim.Optimizer, data: dict[str, torch.Tensor],
+            steps: int, top: int = 15) -> None:
+    """Print the step time and the `top` operators by self CPU time, per step."""
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    bf16 = native_bf16()
+    for _ in range(2):
+        step_ms(model, opt, data, "math", bf16)  # warm-up: oneDNN primitive caches
+    with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+        wall = [step_ms(model, opt, data, "math", bf16) for _ in range(steps)]
+    step = statistics.median(wall)
+    print(f"vla_train_profile_step_ms={step:.1f}")
+    ops = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+    for e in ops[:top]:
+        ms = e.self_cpu_time_total / 1e3 / steps
+        name = e.key.removeprefix("aten::").replace(" ", "_").replace(":", "_")[:48]
+        print(f"vla_train_op_ms_{name}={ms:.1f}  # {100 * ms / step:.1f} % of a step, "
+              f"{e.count // steps} calls")
+    print(f"# {steps} profiled steps, {'bf16' if bf16 else 'fp32'}, math attention; an operator's "
+          "self time is its wall time on the calling thread, intra-op threads inside it; the "
+          "profiler's own overhead is in the step time")
 
 
 if __name__ == "__main__":
