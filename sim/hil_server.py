@@ -17,17 +17,13 @@ Over zenoh (peer, loopback by default; key space below, `<r>` = `--robot`):
   "seed"}`. The arm is not teleported (franky's motion would see a jump): the
   episode's start guard moves it.
 
-The scene is the task's `build(spec)` run on an empty `MjSpec`, exported with
-`MjSpec.to_xml()` and grafted into franky-sim's worldbody (franky-sim builds
-its scene as MJCF XML, not as an `MjSpec`). franky-sim's ground plane is moved
-down to the floor height of the in-process scene, so the table box is the
-surface the cup rests on, as there.
+The scene (the task's objects, table and camera in franky-sim's MJCF) is built by
+`sim/hil_scene.py`.
 
 Rendering reads a shadow `MjData`: a post-step callback copies `qpos` and the mocap poses under a
 lock (about 1 us), the render thread (niced, so physics keeps 1.00x real time)
 runs `scene.pose_for_render` (kinematics, flex vertices, cameras) on its copy;
-rendering the live data would see torn states (franky-sim takes no lock around `mj_step`). Shadows, MSAA and
-reflections are off (5-20x cheaper on llvmpipe).
+rendering the live data would see torn states (franky-sim takes no lock around `mj_step`).
 """
 
 from __future__ import annotations
@@ -43,7 +39,6 @@ import signal
 import sys
 import threading
 import time
-import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -59,76 +54,16 @@ from vlaconf.sim.hil_protocol import (
     sim_key,
     zenoh_config,
 )
+from vlaconf.sim.hil_scene import attach_task, franky_handles
 from vlaconf.sim.l515_model import to_z16
-from vlaconf.sim.scene import look_at_xyaxes, pose_for_render
-from vlaconf.sim.scene_handles import SceneHandles
+from vlaconf.sim.scene import pose_for_render
 from vlaconf.sim.task_base import Task
 from vlaconf.sim.task_config import BaseTaskConfig
 from vlaconf.sim.tasks import make_task
 
 log = logging.getLogger(__name__)
 
-FLOOR_Z = -0.76  # [m] the in-process scene's floor; the table top is z = 0
 PHYSICS_DT = 0.001  # franky-sim's fixed timestep
-ROBOT_PREFIX = "robot0_"
-
-
-# --- scene ----------------------------------------------------------------------------
-
-
-def task_scene_xml(task: Task) -> ET.Element:
-    """The task's table, objects and scene camera as an MJCF `<mujoco>` element (via `MjSpec`)."""
-    cfg = task.config
-    spec = mujoco.MjSpec()
-    t = cfg.table
-    spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX,
-                            size=[t.half_size[0], t.half_size[1], 0.02],
-                            pos=[t.center[0], t.center[1], -0.02], rgba=t.rgba,
-                            friction=[0.8, 0.01, 0.001])
-    task.build(spec)
-    s = cfg.cameras.scene
-    if s.enabled:
-        spec.worldbody.add_camera(name=SCENE_CAMERA, pos=s.pos, fovy=s.fovy_deg,
-                                  xyaxes=look_at_xyaxes(s.pos, s.lookat))
-    spec.compile()
-    return ET.fromstring(spec.to_xml())
-
-
-def attach_task(sim: Any, task: Task) -> None:
-    """Graft the task's scene into a franky-sim `MujocoSimulator` before `init()`."""
-    scene = task_scene_xml(task)
-    world = scene.find("worldbody")
-    assert world is not None
-    for child in list(world):
-        sim.worldbody.append(child)
-    asset = scene.find("asset")
-    if asset is not None and len(asset):
-        target = sim.scene.find("asset")
-        for child in list(asset):
-            target.append(child)
-    for geom in sim.worldbody.findall("geom"):
-        if geom.get("name") == "ground":
-            geom.set("pos", f"0 0 {FLOOR_Z}")
-    visual = sim.scene.find("visual")
-    quality = visual.find("quality")
-    quality.set("shadowsize", "0")
-    quality.set("offsamples", "0")
-    ET.SubElement(visual, "global", offwidth="1920", offheight="1080")
-    ET.SubElement(visual, "map", znear="0.01")
-    for light in sim.worldbody.iter("light"):
-        light.set("castshadow", "false")
-    for mat in sim.scene.iter("material"):
-        if "reflectance" in mat.attrib:
-            mat.set("reflectance", "0")
-
-
-def _handles(model: mujoco.MjModel, cameras: tuple[str, ...]) -> SceneHandles:
-    fingers = tuple(f"{ROBOT_PREFIX}{n}" for n in ("left_finger", "right_finger"))
-    return SceneHandles(
-        arm_joints=tuple(f"{ROBOT_PREFIX}fr3_joint{i}" for i in range(1, 8)),
-        arm_actuators=tuple(f"{ROBOT_PREFIX}fr3_joint{i}" for i in range(1, 8)),
-        gripper_actuator=f"{ROBOT_PREFIX}hand", gripper_tendon="", tcp_site="",
-        finger_bodies=fingers, cameras=cameras)
 
 
 # --- the server -----------------------------------------------------------------------
@@ -217,7 +152,7 @@ class HilServer:
         self._sim, self._server = sim, server
         if self.task is not None:
             cams = (SCENE_CAMERA,) if self._camera is not None else ()
-            self.task.bind(sim.model, _handles(sim.model, cams))
+            self.task.bind(sim.model, franky_handles(sim.model, cams))
             self._apply_reset(self.seed)
         sim.register_post_step_callback(self._post_step)
         self._copy_shadow()
