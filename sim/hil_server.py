@@ -127,6 +127,7 @@ class HilServer:
         self._shadow_mocap: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 3)), np.zeros((0, 4)))
         self._shadow_time = 0.0
         self._session: zenoh.Session | None = None
+        self._render_error: Exception | None = None
         self._decls: list[Any] = []
         self.last_status: dict[str, Any] = {}
 
@@ -162,8 +163,11 @@ class HilServer:
         if self._camera is not None and self._session is not None:
             ready = threading.Event()
             self._spawn(lambda: self._render(ready), "hil-render")
-            if not ready.wait(30.0):
-                raise RuntimeError("HIL camera renderer did not start in 30 s")
+            if not ready.wait(30.0) or self._render_error is not None:
+                self.stop()
+                why = (f"failed: {self._render_error}" if self._render_error is not None
+                       else "did not start in 30 s")
+                raise RuntimeError(f"HIL camera renderer {why} (headless hosts: MUJOCO_GL=egl)")
 
     def stop(self) -> None:
         self._stop.set()
@@ -288,11 +292,16 @@ class HilServer:
         shadow = mujoco.MjData(m)
         c = self._camera
         h, w = self.camera_size
-        rgb_r = mujoco.Renderer(m, h, w)
-        depth_r = None
-        if c.depth:
-            depth_r = mujoco.Renderer(m, h, w)
-            depth_r.enable_depth_rendering()
+        try:  # no GL context (MUJOCO_GL unset on a headless host) fails here: start() says so
+            rgb_r = mujoco.Renderer(m, h, w)
+            depth_r = None
+            if c.depth:
+                depth_r = mujoco.Renderer(m, h, w)
+                depth_r.enable_depth_rendering()
+        except Exception as exc:  # mujoco.FatalError and friends: reported, not lost in a thread
+            self._render_error = exc
+            ready.set()
+            return
         key = sim_key(self.robot, "camera", SCENE_CAMERA)
         pub = self._session.declare_publisher(key)
         ready.set()
