@@ -8,7 +8,10 @@ Header (JSON string under metadata key "vlaconf"):
   (default "fr3"); train: provenance (command, seed, demos, steps, samples, minutes).
 Tensors: the `VLAModel` state dict (float32).
 Training state for `--resume` lives beside it in `<ckpt>.train.safetensors` (AdamW moments
-under "exp_avg/<param>", "exp_avg_sq/<param>", header {"step", "samples", "elapsed_s"}).
+under "exp_avg/<param>", "exp_avg_sq/<param>", the optimiser's own weights under
+"param/<param>", header {"step", "samples", "elapsed_s", "ema_updates"}). With weight
+averaging (`TrainConfig.ema`) the checkpoint holds the averaged weights and the train state
+the raw ones; `raw_checkpoint` writes the raw ones as a checkpoint of their own.
 Every load error names the field (header key or tensor name) that is wrong.
 """
 
@@ -150,9 +153,11 @@ def train_state_path(path: str | Path) -> Path:
 
 def save_train_state(path: str | Path, opt: torch.optim.AdamW, model: VLAModel,
                      progress: dict[str, Any]) -> None:
-    """AdamW moments of every parameter, by parameter name, plus `progress` as the header."""
+    """AdamW moments and the values of every parameter of `model` (the optimised weights,
+    not the average), by parameter name, plus `progress` as the header."""
     names = {id(p): n for n, p in model.named_parameters()}
-    tensors: dict[str, torch.Tensor] = {}
+    tensors: dict[str, torch.Tensor] = {f"param/{n}": p.detach().float().contiguous().clone()
+                                        for n, p in model.named_parameters()}
     for group in opt.param_groups:
         for p in group["params"]:
             st = opt.state.get(p, {})
@@ -169,9 +174,12 @@ def save_train_state(path: str | Path, opt: torch.optim.AdamW, model: VLAModel,
 
 def load_train_state(path: str | Path, opt: torch.optim.AdamW, model: VLAModel
                      ) -> dict[str, Any]:
-    """Restore AdamW moments saved by `save_train_state`; returns the progress header."""
+    """Restore AdamW moments saved by `save_train_state`, and `model`'s optimised weights
+    where the state has them (states written before weight averaging do not: there the
+    checkpoint's weights are the optimised ones); returns the progress header."""
     src = train_state_path(path)
     progress, tensors = _header(src)
+    _load_params(model, tensors, src)
     step = torch.tensor(float(progress.get("adam_step", 0.0)))
     for name, p in model.named_parameters():
         for key in ("exp_avg", "exp_avg_sq"):
@@ -182,3 +190,32 @@ def load_train_state(path: str | Path, opt: torch.optim.AdamW, model: VLAModel
         opt.state[p] = {"step": step.clone(), "exp_avg": tensors[f"exp_avg/{name}"].clone(),
                         "exp_avg_sq": tensors[f"exp_avg_sq/{name}"].clone()}
     return progress
+
+
+def _load_params(model: VLAModel, tensors: dict[str, torch.Tensor], src: Path) -> None:
+    params = dict(model.named_parameters())
+    if not any(k.startswith("param/") for k in tensors):
+        return
+    with torch.no_grad():
+        for name, p in params.items():
+            t = tensors.get(f"param/{name}")
+            if t is None or t.shape != p.shape:
+                raise VLACheckpointError(f"{src}: field 'tensor param/{name}': missing or "
+                                         f"wrong shape")
+            p.copy_(t)
+
+
+def raw_checkpoint(path: str | Path, out: str | Path) -> VLACheckpoint:
+    """Write the optimised (not averaged) weights of the run that wrote `path` to `out`,
+    from its train state, with the same header; `train.weights` says "raw"."""
+    path = Path(path)
+    ckpt = load(path)
+    src = train_state_path(path)
+    _, tensors = _header(src)
+    if not any(k.startswith("param/") for k in tensors):
+        raise VLACheckpointError(f"{src}: field 'tensor param/*': missing (a train state "
+                                 f"from before weight averaging: its checkpoint is raw)")
+    _load_params(ckpt.model, tensors, src)
+    ckpt.train = {**ckpt.train, "weights": "raw"}
+    save(ckpt, out)
+    return ckpt

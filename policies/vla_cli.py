@@ -2,7 +2,9 @@
 
     python -m vlaconf.policies.vla_cli train --demos DIR [DIR ...] --out CKPT [--minutes M]
         [--resume] [--seed S] [--batch B] [--bf16 | --no-bf16] [--max-steps N] [--threads T]
-        [--layouts FILE ...] [--layout-batch B]
+        [--layouts FILE ...] [--layout-batch B] [--ema DECAY]
+    python -m vlaconf.policies.vla_cli raw CKPT --out OUT
+        (the optimised weights of CKPT's run, from its train state, not the average)
     python -m vlaconf.policies.vla_cli layouts --tasks T [T ...] --count N --out FILE [--seed S]
         [--size PX]    (rendered scene layouts for the key-point loss, vla_layouts.py)
     python -m vlaconf.policies.vla_cli info CKPT
@@ -21,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from .vla_checkpoint import VLACheckpointError, load
+from .vla_checkpoint import VLACheckpointError, load, raw_checkpoint
 from .vla_data import DemoFormatError
 from .vla_layouts import Layouts, render_layouts
 from .vla_model import VLAConfig
@@ -71,6 +73,11 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--layouts", type=Path, nargs="+", default=[],
                    help="rendered layout files (vlaconf-policy layouts): key-point loss on them too")
     t.add_argument("--layout-batch", type=int, default=None, help="layout frames per step")
+    t.add_argument("--ema", type=float, default=None,
+                   help="decay of the weight average the checkpoint holds (0: the last step's)")
+    r = sub.add_parser("raw", help="write the optimised weights of a run, not its average")
+    r.add_argument("checkpoint", type=Path, help="a checkpoint with its .train.safetensors")
+    r.add_argument("--out", type=Path, required=True, help="output checkpoint")
     lay = sub.add_parser("layouts", help="render scene layouts and their key points")
     lay.add_argument("--tasks", nargs="+", required=True, help="task names")
     lay.add_argument("--count", type=int, required=True, help="layouts per task")
@@ -145,6 +152,10 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.cmd == "layouts":
             return _layouts(args)
+        if args.cmd == "raw":
+            c = raw_checkpoint(args.checkpoint, args.out)
+            print(f"weights=raw train_steps={c.train.get('train_steps')} out={args.out}")
+            return 0
         if args.threads is not None:
             torch.set_num_threads(args.threads)
         cfg = TrainConfig(minutes=args.minutes, max_steps=args.max_steps, batch=args.batch,
@@ -159,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
             cfg = replace(cfg, layouts=tuple(args.layouts))
         if args.layout_batch is not None:
             cfg = replace(cfg, layout_batch=args.layout_batch)
+        if args.ema is not None:
+            cfg = replace(cfg, ema=args.ema)
         command = shlex.join(["vlaconf-policy", *(sys.argv[1:] if argv is None else argv)])
         res = train(list(args.demos), args.out, cfg, resume=args.resume, command=command,
                     corrections=list(args.corrections))

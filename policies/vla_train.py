@@ -1,9 +1,11 @@
 """Training loop of the built-in VLA: time-bounded behaviour cloning with flow matching.
 
 AdamW (linear warm-up, then cosine decay over the budget), gradient clipping at 1,
-optional bf16 autocast on CPU, on by default where the CPU has native bf16 (`native_bf16`). A
-checkpoint plus its training state (`vla_checkpoint`) is written every `save_every_s`
-and at the end, so `resume=True` continues an interrupted or extended run.
+optional bf16 autocast on CPU, on by default where the CPU has native bf16 (`native_bf16`),
+and an exponential moving average of the weights (`vla_ema`), which the checkpoint holds. A
+checkpoint plus its training state (`vla_checkpoint`: the optimised weights and AdamW's
+moments) is written every `save_every_s` and at the end, so `resume=True` continues an
+interrupted or extended run.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from . import vla_checkpoint as ck
 from .vla_data import SCENE_KEY, DemoSet, load_demos
+from .vla_ema import WeightAverage
 from .vla_kinematics import TcpKinematics
 from .vla_layouts import LayoutBatcher, Layouts
 from .vla_model import VLAConfig, VLAModel, key_point_loss
@@ -73,6 +76,10 @@ class TrainConfig:
     # the trunk, so 4 draws give the head 4x the flow-matching signal at ~10 % more time.
     flow_samples: int = 4
     aux_weight: float = 1.0  # auxiliary key-point loss (models with aux_points > 0)
+    # Decay of the weight average the checkpoint holds (0 = the last step's weights). With
+    # the warm-up of `vla_ema` a run of a few thousand steps averages its last few hundred:
+    # the 60-minute runs on two cores are 3-6 k steps of batch 64.
+    ema: float = 0.999
     # Rendered scene layouts (`vla_layouts`): each step adds the key-point loss of
     # `layout_batch` layout frames (keypoint path only, about a tenth of a demo sample's
     # cost), so the path sees thousands of object placements rather than one per demo.
@@ -101,6 +108,8 @@ class TrainConfig:
             object.__setattr__(self, "bf16", native_bf16())
         if self.layouts and self.layout_batch < 1:
             raise ValueError(f"TrainConfig.layout_batch must be >= 1 with layouts, got {self.layout_batch}")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"TrainConfig.ema must be in [0, 1), got {self.ema}")
         if self.attention not in ATTENTION:
             raise ValueError(f"TrainConfig.attention must be one of {ATTENTION}, "
                              f"got {self.attention!r}")
@@ -202,8 +211,13 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     progress: dict[str, Any] = {"step": 0, "samples": 0, "elapsed_s": 0.0}
+    # Made before the train state replaces the (averaged) checkpoint weights of a resumed
+    # run with the optimised ones: the average goes on from where it was.
+    average = WeightAverage(model, cfg.ema) if cfg.ema else None
     if resume and ck.train_state_path(out).is_file():
         progress.update(ck.load_train_state(out, opt, model))
+    if average is not None:
+        average.updates = int(progress.get("ema_updates", 0))
     step0, samples0 = int(progress["step"]), int(progress["samples"])
     batcher = Batcher(demos, norm, vocab, horizon=model.cfg.chunk, max_words=model.cfg.max_words,
                       shift=cfg.shift_px, space=space, aux_points=model.cfg.aux_points)
@@ -222,17 +236,20 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "layouts": [str(p) for p in cfg.layouts],
                        "layout_frames": 0 if layouts is None else len(layouts.frames),
                        "layout_batch": cfg.layout_batch, "layout_weight": cfg.layout_weight,
+                       "ema": cfg.ema, "weights": "ema" if average is not None else "raw",
                        "steps_per_task": {t: len(g) for t, g in
                                           zip(sampler.tasks, sampler.groups, strict=True)}})
 
     def checkpoint(step: int, elapsed: float) -> None:
         provenance.update({"train_steps": step, "train_samples": samples0 + (step - step0)
                            * cfg.batch, "train_minutes": round(elapsed / 60, 2)})
-        ck.save(ck.VLACheckpoint(model=model, vocab=vocab, norm=norm, camera=cfg.camera,
+        ck.save(ck.VLACheckpoint(model=average.model if average is not None else model,
+                                 vocab=vocab, norm=norm, camera=cfg.camera,
                                  record_size=cfg.record_size, control_hz=cfg.control_hz,
                                  train=provenance, robot=demos.robot), out)
         ck.save_train_state(out, opt, model, {"step": step, "samples": provenance[
-            "train_samples"], "elapsed_s": elapsed})
+            "train_samples"], "elapsed_s": elapsed,
+            "ema_updates": average.updates if average is not None else 0})
 
     losses: list[float] = []
     start = time.perf_counter()
@@ -266,6 +283,8 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
             loss.backward()  # type: ignore[no-untyped-call]  # the forward's kernel picks its own
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
+            if average is not None:
+                average.update(model)
             losses.append(float(loss.detach()))
             step += 1
             rate = (step - step0) * cfg.batch / (time.perf_counter() - start)
