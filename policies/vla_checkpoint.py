@@ -192,30 +192,32 @@ def load_train_state(path: str | Path, opt: torch.optim.AdamW, model: VLAModel
     return progress
 
 
-def _load_params(model: VLAModel, tensors: dict[str, torch.Tensor], src: Path) -> None:
-    params = dict(model.named_parameters())
+def _load_params(model: VLAModel, tensors: dict[str, torch.Tensor], src: Path) -> bool:
+    """Copy the `param/<name>` tensors into `model`; False where the state holds none."""
     if not any(k.startswith("param/") for k in tensors):
-        return
+        return False
     with torch.no_grad():
-        for name, p in params.items():
+        for name, p in model.named_parameters():
             t = tensors.get(f"param/{name}")
             if t is None or t.shape != p.shape:
                 raise VLACheckpointError(f"{src}: field 'tensor param/{name}': missing or "
                                          f"wrong shape")
             p.copy_(t)
+    return True
 
 
 def raw_checkpoint(path: str | Path, out: str | Path) -> VLACheckpoint:
     """Write the optimised (not averaged) weights of the run that wrote `path` to `out`,
     from its train state, with the same header; `train.weights` says "raw"."""
-    path = Path(path)
+    path, out = Path(path), Path(out)
+    if out.resolve() == path.resolve():  # would replace the averaged weights it reads
+        raise VLACheckpointError(f"{out}: --out is the checkpoint being read; give another path")
     ckpt = load(path)
     src = train_state_path(path)
     _, tensors = _header(src)
-    if not any(k.startswith("param/") for k in tensors):
+    if not _load_params(ckpt.model, tensors, src):
         raise VLACheckpointError(f"{src}: field 'tensor param/*': missing (a train state "
                                  f"from before weight averaging: its checkpoint is raw)")
-    _load_params(ckpt.model, tensors, src)
     ckpt.train = {**ckpt.train, "weights": "raw"}
     save(ckpt, out)
     return ckpt

@@ -130,3 +130,15 @@ def test_raw_of_a_state_without_weights_names_what_is_missing(tmp_path: Path) ->
     assert main(["raw", str(out), "--out", str(tmp_path / "r.safetensors")]) == 2
     with pytest.raises(ck.VLACheckpointError, match=r"param/\*"):
         ck.raw_checkpoint(out, tmp_path / "r.safetensors")
+
+
+def test_raw_refuses_to_overwrite_the_checkpoint_it_reads(tmp_path: Path, demo_dir: Path) -> None:
+    cfg = TrainConfig(minutes=None, max_steps=2, batch=4, bf16=False, progress=False,
+                      model=TINY, ema=0.9)
+    out = tmp_path / "m.safetensors"
+    train([demo_dir], out, cfg)
+    before = out.read_bytes()
+    with pytest.raises(ck.VLACheckpointError, match="the checkpoint being read"):
+        ck.raw_checkpoint(out, tmp_path / "." / "m.safetensors")
+    assert main(["raw", str(out), "--out", str(out)]) == 2
+    assert out.read_bytes() == before
