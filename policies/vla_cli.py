@@ -64,6 +64,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="input size [px] of a separate keypoint stem (0 = off)")
     t.add_argument("--keypoint-dilations", type=int, nargs="+", default=None,
                    help="dilations of the keypoint stem's 3x3 convs (default 1; docs/policy.md)")
+    t.add_argument("--keypoint-coarse-dilations", type=int, nargs="+", default=None,
+                   help="dilations of 3x3 convs on the keypoint stem's half-size branch (default none)")
     t.add_argument("--aux-in-context", action="store_true",
                    help="give the head the predicted key points and the raw proprio")
     t.add_argument("--flow-samples", type=int, default=None,
@@ -112,6 +114,8 @@ def _model_config(args: argparse.Namespace) -> VLAConfig:
         kw["keypoint_image"] = args.keypoint_image
     if args.keypoint_dilations is not None:
         kw["keypoint_dilations"] = tuple(args.keypoint_dilations)
+    if args.keypoint_coarse_dilations is not None:
+        kw["keypoint_coarse_dilations"] = tuple(args.keypoint_coarse_dilations)
     if args.image_size == 128:
         kw.update(image_size=128, patch=16, stem_channels=(32, 64, 64))
     elif args.image_size == 64:

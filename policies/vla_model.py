@@ -77,6 +77,11 @@ class VLAConfig:
     # them (a 2026-12-21 multi-task checkpoint placed them 2-8 cm off on in-distribution
     # frames); (1, 2, 4): 32 px, about a quarter of the image.
     keypoint_dilations: tuple[int, ...] = (1,)
+    # Dilations of 3 x 3 convs on a coarse branch: a stride-2 conv from the 64 x 64 map to
+    # 32 x 32 cells, these convs (16 channels), then bilinear upsampling added to the fine
+    # map before the keypoint maps (() = off). A conv there costs a quarter of one at
+    # 64 x 64: (1,) + coarse (1, 2, 4) reach as far as (1, 2, 4, 8) at about half its cost.
+    keypoint_coarse_dilations: tuple[int, ...] = ()
     # The head's context also gets the predicted key points and the normalised proprio
     # as they are: the experts move the TCP towards an object, a difference of the two
     # that an MLP forms from raw coordinates far more easily than from 32 embedded
@@ -88,12 +93,16 @@ class VLAConfig:
         if self.aux_in_context and not self.aux_points:
             raise ValueError("aux_in_context needs aux_points > 0")
         object.__setattr__(self, "keypoint_dilations", tuple(self.keypoint_dilations))  # JSON: a list
+        object.__setattr__(self, "keypoint_coarse_dilations", tuple(self.keypoint_coarse_dilations))
         if not self.keypoint_dilations or any(d < 1 for d in self.keypoint_dilations):
             raise ValueError(f"keypoint_dilations must be one or more positive integers, "
                              f"got {self.keypoint_dilations}")
-        if self.keypoint_dilations != (1,) and not self.keypoint_image:
-            raise ValueError("keypoint_dilations shape the separate keypoint stem: they need "
-                             "keypoint_image > 0")
+        if any(d < 1 for d in self.keypoint_coarse_dilations):
+            raise ValueError(f"keypoint_coarse_dilations must be positive integers, "
+                             f"got {self.keypoint_coarse_dilations}")
+        if (self.keypoint_dilations != (1,) or self.keypoint_coarse_dilations) and not self.keypoint_image:
+            raise ValueError("keypoint_dilations and keypoint_coarse_dilations shape the separate "
+                             "keypoint stem: they need keypoint_image > 0")
         if self.keypoint_image and (self.keypoint_image % self.image_size or not self.keypoints):
             raise ValueError(f"keypoint_image {self.keypoint_image} must be a multiple of "
                              f"image_size {self.image_size}, with keypoints > 0")
@@ -136,6 +145,7 @@ class VLAConfig:
         d = asdict(self)
         d["stem_channels"] = list(self.stem_channels)
         d["keypoint_dilations"] = list(self.keypoint_dilations)
+        d["keypoint_coarse_dilations"] = list(self.keypoint_coarse_dilations)
         return d
 
     @classmethod
@@ -192,6 +202,11 @@ def _nhwc(x: Tensor) -> Tensor:
     return x.contiguous(memory_format=torch.channels_last)
 
 
+def _block(cin: int, cout: int, groups: int) -> list[nn.Module]:
+    """A stride-2 4 x 4 conv halving the map's side, then GroupNorm and GELU."""
+    return [nn.Conv2d(cin, cout, 4, stride=2, padding=1), nn.GroupNorm(groups, cout), nn.GELU()]
+
+
 def _dilated(ch: int, dilation: int) -> list[nn.Module]:
     """A 3 x 3 conv keeping the map's size, then GroupNorm and GELU."""
     return [nn.Conv2d(ch, ch, 3, padding=dilation, dilation=dilation), nn.GroupNorm(4, ch), nn.GELU()]
@@ -205,7 +220,7 @@ class VLAModel(nn.Module):
         self.cfg = cfg
         d = cfg.d_model
         def block(cin: int, cout: int) -> list[nn.Module]:
-            return [nn.Conv2d(cin, cout, 4, stride=2, padding=1), nn.GroupNorm(8, cout), nn.GELU()]
+            return _block(cin, cout, 8)
 
         chans = cfg.stem_channels
         self.stem_fine = nn.Sequential(*block(3, chans[0]))  # stride 2: the keypoints' map
@@ -219,6 +234,11 @@ class VLAModel(nn.Module):
         self.keypoint_stem = (nn.Sequential(*block(3, 16), *(m for dil in cfg.keypoint_dilations
                                                             for m in _dilated(16, dil)))
                               if cfg.keypoint_image else None)
+        # Its own attribute, so that checkpoints without the branch load as they were saved.
+        self.keypoint_coarse = (
+            nn.Sequential(*_block(16, 16, 4),
+                          *(m for dil in cfg.keypoint_coarse_dilations for m in _dilated(16, dil)))
+            if cfg.keypoint_coarse_dilations else None)
         kp_in = 16 if cfg.keypoint_image else chans[0]
         self.keypoint_maps = nn.Conv2d(kp_in, k, 1) if k else None
         self.keypoint_proj = nn.Sequential(nn.Linear(2 * k, d), nn.GELU(), nn.Linear(d, d)) if k else None
@@ -252,6 +272,17 @@ class VLAModel(nn.Module):
         cfg = self.cfg
         extra = 3 * cfg.aux_points + cfg.state_dim if cfg.aux_in_context else 0
         return (3 if cfg.keypoints else 2) * cfg.d_model + extra
+
+    def _keypoint_features(self, x_in: Tensor) -> Tensor:
+        """(B, 3, S, S) in [-1, 1] -> (B, 16, S/2, S/2): the separate keypoint stem, plus the
+        coarse branch upsampled where there is one."""
+        assert self.keypoint_stem is not None
+        fine: Tensor = self.keypoint_stem(_nhwc(x_in))
+        if self.keypoint_coarse is None:
+            return fine
+        coarse = nn.functional.interpolate(self.keypoint_coarse(fine), size=fine.shape[-2:],
+                                           mode="bilinear", align_corners=False)
+        return fine + coarse
 
     def _keypoint_xy(self, fine: Tensor) -> Tensor:
         """(B, C, S/2, S/2) stride-2 features -> (B, 2K): the K expected (x, y) in [-1, 1]
@@ -292,7 +323,7 @@ class VLAModel(nn.Module):
         xy = None
         if self.cfg.keypoints:
             assert self.keypoint_proj is not None
-            xy = self._keypoint_xy(self.keypoint_stem(_nhwc(x_in))
+            xy = self._keypoint_xy(self._keypoint_features(x_in)
                                    if self.keypoint_stem is not None else fine)
             parts.append(self.keypoint_proj(xy.to(fine.dtype)).to(x.dtype))
         points = self.aux_head(xy) if self.aux_head is not None and xy is not None else None
@@ -310,8 +341,8 @@ class VLAModel(nn.Module):
         if self.aux_head is None:
             raise ValueError("locate needs a model with aux_points > 0")
         x_in = image * 2.0 - 1.0  # without keypoint_image the input is the token stem's size
-        stem = self.keypoint_stem if self.keypoint_stem is not None else self.stem_fine
-        feat = stem(_nhwc(x_in))
+        feat = (self._keypoint_features(x_in) if self.keypoint_stem is not None
+                else self.stem_fine(_nhwc(x_in)))
         out: Tensor = self.aux_head(self._keypoint_xy(feat))
         return out
 

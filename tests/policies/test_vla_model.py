@@ -199,6 +199,39 @@ def test_keypoint_dilations_widen_the_keypoint_stem_and_round_trip() -> None:
         VLAConfig(**{**base, "keypoint_image": 0, "keypoint_dilations": (1, 2)})
 
 
+def test_a_coarse_branch_adds_half_size_dilated_convs_and_round_trips() -> None:
+    base = {**TINY.to_json(), "stem_channels": (8, 16), "keypoint_image": 32, "keypoints": 4,
+            "aux_points": 2}
+    coarse = VLAConfig(**{**base, "keypoint_coarse_dilations": (1, 2)})
+    assert VLAConfig(**base).keypoint_coarse_dilations == ()  # the default: no branch
+    assert VLAModel(VLAConfig(**base)).keypoint_coarse is None
+    assert VLAConfig.from_json(coarse.to_json()) == coarse
+    header = coarse.to_json()
+    del header["keypoint_coarse_dilations"]  # a header written before the option
+    assert VLAConfig.from_json(header).keypoint_coarse_dilations == ()
+    torch.manual_seed(0)
+    m = VLAModel(coarse).eval()
+    assert m.keypoint_coarse is not None
+    convs = [c for c in m.keypoint_coarse.modules() if isinstance(c, torch.nn.Conv2d)]
+    assert [(c.stride, c.dilation) for c in convs] == [((2, 2), (1, 1)), ((1, 1), (1, 1)),
+                                                       ((1, 1), (2, 2))]
+    img = torch.rand(2, 3, 32, 32)
+    x_in = img * 2.0 - 1.0
+    fine = m.keypoint_stem(x_in)  # type: ignore[misc]
+    feat = m._keypoint_features(x_in)
+    assert feat.shape == fine.shape == (2, 16, 16, 16)
+    assert not torch.allclose(feat, fine)  # the branch is added, not dropped
+    inp = _inputs(2, coarse)
+    inp["image"] = img
+    out = m.trunk(**inp)
+    assert out.key_points is not None
+    torch.testing.assert_close(m.locate(img), out.key_points)
+    with pytest.raises(ValueError, match="keypoint_coarse_dilations"):
+        VLAConfig(**{**base, "keypoint_coarse_dilations": (1, 0)})
+    with pytest.raises(ValueError, match="keypoint_image > 0"):
+        VLAConfig(**{**base, "keypoint_image": 0, "keypoint_coarse_dilations": (1,)})
+
+
 @pytest.mark.parametrize("keypoint_image", [0, 32])
 def test_locate_is_the_trunks_key_point_path_alone(keypoint_image: int) -> None:
     torch.manual_seed(0)
