@@ -2,7 +2,7 @@
 
     python bench/vla_keypoints.py --demos DIR [DIR ...] [--layouts FILE ...] \
         --eval-demos DIR [DIR ...] [--eval-layouts FILE ...] [--steps 800] [--batch 64] \
-        [--dilations 1] [--no-train-demos] [--seed 0] [--threads 1]
+        [--dilations 1] [--coarse-dilations 1 2 4] [--no-train-demos] [--seed 0] [--threads 1]
 
 Trains a fresh model's keypoint stem, maps and auxiliary head only (`VLAModel.locate`, no
 trunk, no flow head) with `key_point_loss` on the training demos' frames and/or rendered
@@ -61,6 +61,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=800)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--dilations", type=int, nargs="+", default=[1])
+    p.add_argument("--coarse-dilations", type=int, nargs="+", default=[],
+                   help="the keypoint stem's half-size branch (VLAConfig.keypoint_coarse_dilations)")
     p.add_argument("--every", type=int, default=4, help="evaluate every N-th demo frame")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
@@ -71,7 +73,8 @@ def main() -> None:
         raise SystemExit("--steps, --batch and --every must be >= 1")
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
-    cfg = VLAConfig(keypoint_dilations=tuple(a.dilations))
+    cfg = VLAConfig(keypoint_dilations=tuple(a.dilations),
+                    keypoint_coarse_dilations=tuple(a.coarse_dilations))
     demos = load_demos(a.demos, cfg.input_size)
     if demos.env is None or not np.isfinite(demos.env).any():
         raise SystemExit(f"{a.demos}: no observation.environment_state key points to train on")
@@ -88,7 +91,8 @@ def main() -> None:
     assert model.keypoint_stem is not None and model.keypoint_maps is not None
     assert model.aux_head is not None
     params = [*model.keypoint_stem.parameters(), *model.keypoint_maps.parameters(),
-              *model.aux_head.parameters()]
+              *model.aux_head.parameters(),
+              *(model.keypoint_coarse.parameters() if model.keypoint_coarse is not None else ())]
     opt = torch.optim.AdamW(params, lr=1e-3)
     rng = np.random.default_rng(a.seed)
     bf16 = native_bf16()  # as training decides it

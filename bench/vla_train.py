@@ -2,7 +2,8 @@
 in the same run.
 
     python bench/vla_train.py [--steps 15] [--threads 1] [--batch 64] [--rounds 3]
-                              [--dilations 1 2 4 8] [--layouts 32] [--profile]
+                              [--dilations 1 2 4 8] [--coarse-dilations 1 2 4] [--layouts 32]
+                              [--profile | --stems 1,2,4,8 1/1,2,4 ... | --loop DIR ...]
 
 One step = the model's loss on a batch of the training shapes (128 px image, 16 words, the
 tcp_delta proprio, a 16-row chunk, key points; 4 flow samples as `TrainConfig`), backward,
@@ -21,6 +22,20 @@ bf16 autocast, and `math` in fp32; `vla_train_math_speedup=<default / math>` (bf
 Where the CPU has no native bf16 a bf16 step is about 10x an fp32 one (docs/benchmarks.md):
 `--rounds 1 --steps 2` keeps the run to a few minutes there.
 
+`--stems SPEC ...` instead times keypoint stems against each other in the same run, the
+variant training picks here (`math`, bf16 only where native), the first SPEC the baseline: a
+SPEC is the fine dilations, optionally `/` and the coarse branch's
+(`VLAConfig.keypoint_coarse_dilations`), e.g. `1,2,4,8` or `1/1,2,4`. Prints
+`vla_train_step_ms_stem_<spec>=<median ms>` and `vla_train_stem_speedup_<spec>=<baseline / it>`
+(`,` and `/` written `-` and `_` in the names).
+
+`--loop DIR ...` instead runs `--steps` steps of the real training loop (`vla_train.train`:
+batches drawn from those demo directories, `--layout-file` rendered layouts, the weight
+average, the progress bar) with the stem of `--dilations`/`--coarse-dilations`, then as many
+steps of that model on fixed random tensors, and prints `vla_train_loop_step_ms=`,
+`vla_train_bench_step_ms=` and `vla_train_loop_overhead=<loop / bench>`: what the loop adds
+to the model's own step. Demo loading is outside both.
+
 `--profile` instead runs `--steps` steps of the variant training would pick on this CPU
 (`math`, bf16 only where native) under torch.profiler and prints where a step goes:
 `vla_train_profile_step_ms=<ms>` and, per operator by self CPU time,
@@ -32,6 +47,8 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import torch
 
@@ -76,14 +93,30 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--dilations", type=int, nargs="+", default=None,
                    help="the keypoint stem's dilations (VLAConfig.keypoint_dilations)")
+    p.add_argument("--coarse-dilations", type=int, nargs="+", default=None,
+                   help="the keypoint stem's coarse branch (VLAConfig.keypoint_coarse_dilations)")
+    p.add_argument("--stems", nargs="+", default=None,
+                   help="compare keypoint stems: FINE[/COARSE] dilations, comma-separated")
     p.add_argument("--layouts", type=int, default=0,
                    help="layout frames per step through the keypoint path (training's --layouts: 32)")
+    p.add_argument("--loop", type=Path, nargs="+", default=None,
+                   help="demo directories: time the real training loop against the bench step")
+    p.add_argument("--layout-file", type=Path, default=None,
+                   help="with --loop: rendered layouts (vlaconf-policy layouts)")
     p.add_argument("--profile", action="store_true",
                    help="profile the variant training picks here instead of timing all three")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    cfg = VLAConfig() if a.dilations is None else VLAConfig(keypoint_dilations=tuple(a.dilations))
+    if a.stems:
+        compare_stems(a.stems, a.batch, a.layouts, a.rounds, a.steps)
+        return
+    cfg = replace(VLAConfig(), **{k: tuple(v) for k, v in (("keypoint_dilations", a.dilations),
+                                                          ("keypoint_coarse_dilations",
+                                                           a.coarse_dilations)) if v})
+    if a.loop:
+        compare_loop(cfg, a.loop, a.layout_file, a.batch, a.steps)
+        return
     model = VLAModel(cfg).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     data = batch(cfg, a.batch, a.layouts)
@@ -104,8 +137,73 @@ def main() -> None:
     print(f"vla_train_bf16_speedup={med['math_fp32'] / med['math_bf16']:.3f}")
     print(f"native_bf16={int(native_bf16())}")
     print(f"# {a.rounds} rounds x {a.steps} steps per variant, batch {a.batch}, "
-          f"{a.threads} thread(s), keypoint dilations {cfg.keypoint_dilations}, "
+          f"{a.threads} thread(s), keypoint dilations {cfg.keypoint_dilations}, coarse "
+          f"{cfg.keypoint_coarse_dilations}, "
           f"{a.layouts} layout frames")
+
+
+def stem_config(spec: str) -> VLAConfig:
+    """`1,2,4,8` or `1/1,2,4` -> the default config with that keypoint stem."""
+    fine, _, coarse = spec.partition("/")
+    try:
+        kw = {"keypoint_dilations": tuple(int(d) for d in fine.split(",")),
+              "keypoint_coarse_dilations": tuple(int(d) for d in coarse.split(",") if d)}
+    except ValueError:
+        raise SystemExit(f"--stems: {spec!r} is not FINE[/COARSE] comma-separated dilations") from None
+    return replace(VLAConfig(), **kw)
+
+
+def compare_stems(specs: list[str], b: int, layouts: int, rounds: int, steps: int) -> None:
+    """Time each stem's training step in alternating rounds; print medians and speedups."""
+    bf16 = native_bf16()
+    runs = []
+    for spec in specs:
+        torch.manual_seed(0)
+        cfg = stem_config(spec)
+        model = VLAModel(cfg).train()
+        runs.append((spec, model, torch.optim.AdamW(model.parameters(), lr=1e-4),
+                     batch(cfg, b, layouts)))
+    times: dict[str, list[float]] = {spec: [] for spec in specs}
+    for _ in range(rounds):
+        for spec, model, opt, data in runs:
+            step_ms(model, opt, data, "math", bf16)  # warm-up: oneDNN primitive caches
+            times[spec] += [step_ms(model, opt, data, "math", bf16) for _ in range(steps)]
+    med = {k: statistics.median(v) for k, v in times.items()}
+    base = med[specs[0]]
+    for spec, ms in med.items():
+        name = spec.replace(",", "-").replace("/", "_")
+        print(f"vla_train_step_ms_stem_{name}={ms:.1f}")
+        print(f"vla_train_stem_speedup_{name}={base / ms:.3f}")
+    print(f"# {rounds} rounds x {steps} steps per stem, batch {b}, {layouts} layout frames, "
+          f"{'bf16' if bf16 else 'fp32'}, math attention, baseline {specs[0]}")
+
+
+def compare_loop(cfg: VLAConfig, demos: list[Path], layout_file: Path | None, b: int,
+                 steps: int) -> None:
+    """Steps of `train` on real demos against bench steps of the model it trained."""
+    import tempfile
+
+    from vlaconf.policies.vla_train import TrainConfig, train
+
+    tcfg = TrainConfig(model=cfg, batch=b, minutes=None, max_steps=steps + 1,
+                       layouts=(layout_file,) if layout_file else (), progress=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        res = train(demos, Path(tmp) / "loop.safetensors", tcfg)
+    # The first step (oneDNN's primitive caches) is in the rate: steps + 1 amortise it.
+    loop_ms = b / res.samples_per_s * 1e3
+    torch.manual_seed(0)
+    model = VLAModel(cfg).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    data = batch(cfg, b, tcfg.layout_batch if layout_file else 0)
+    step_ms(model, opt, data, "math", native_bf16())
+    bench_ms = statistics.median(step_ms(model, opt, data, "math", native_bf16())
+                                 for _ in range(steps))
+    print(f"vla_train_loop_step_ms={loop_ms:.1f}")
+    print(f"vla_train_bench_step_ms={bench_ms:.1f}")
+    print(f"vla_train_loop_overhead={loop_ms / bench_ms:.3f}")
+    print(f"# {steps} steps each, batch {b}, demos {[str(d) for d in demos]}, layouts "
+          f"{layout_file}, keypoint dilations {cfg.keypoint_dilations}, coarse "
+          f"{cfg.keypoint_coarse_dilations}")
 
 
 def profile(model: VLAModel, opt: torch.optim.Optimizer, data: dict[str, torch.Tensor],
