@@ -69,13 +69,6 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
-@pytest.fixture(scope="module")
-def demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("demos")
-    write_demos(root)
-    return root
-
-
 def test_loads_successful_episodes_with_resized_frames(demo_dir: Path) -> None:
     d = load_demos([demo_dir], 32)
     # the failed episode is skipped, the NaN 'hold' row at each end dropped

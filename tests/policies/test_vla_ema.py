@@ -13,7 +13,6 @@ from vlaconf.policies.vla_cli import main
 from vlaconf.policies.vla_ema import WeightAverage
 from vlaconf.policies.vla_model import VLAModel
 from vlaconf.policies.vla_train import TrainConfig, train
-from vlaconf.tests.policies.test_vla_data import write_demos
 from vlaconf.tests.policies.test_vla_model import TINY
 from vlaconf.tests.policies.test_vla_policy import tiny_checkpoint
 
@@ -21,13 +20,6 @@ from vlaconf.tests.policies.test_vla_policy import tiny_checkpoint
 @pytest.fixture(autouse=True)
 def _one_thread() -> None:
     torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("demos")
-    write_demos(root)
-    return root
 
 
 def _fill(model: VLAModel, value: float) -> None:
