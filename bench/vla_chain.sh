@@ -9,7 +9,9 @@
 # MINUTES (default 50) is the training budget; EPISODES (default 20) the benchmark's seeds
 # (0..EPISODES-1) per task. The demo counts are CUP_PLAIN, CUP_DART, DUCK_PLAIN, DUCK_DART,
 # TOWEL_PLAIN, TOWEL_DART (defaults below, the 2026-12-21 and 12-23 runs'), the layouts per
-# task LAYOUTS (default 600). A finished stage leaves OUT.done and is skipped when the chain runs again; a
+# task LAYOUTS (default 600), the keypoint stem's options STEM (default the coarse branch,
+# docs/policy_runs.md "The coarse branch"; the 2026-12-23 runs': "--keypoint-dilations 1 2 4 8").
+# A finished stage leaves OUT.done and is skipped when the chain runs again; a
 # stopped collection goes on from the seeds it has recorded, a stopped training resumes (`vlaconf-policy train --resume`,
 # a fresh cosine schedule over the budget given).
 # Set PY (default .venv/bin/python) and BIN (.venv/bin).
@@ -55,7 +57,7 @@ if [ ! -f "$W/mt.safetensors.done" ]; then
     RESUME=()
     [ -f "$W/mt.safetensors.train.safetensors" ] && RESUME=(--resume)
     $BIN/vlaconf-policy train --demos "${DEMOS[@]}" --layouts "$W/layouts.npz" \
-        --keypoint-dilations 1 2 4 8 --out "$W/mt.safetensors" --minutes "$MIN" --seed 0 \
+        ${STEM:---keypoint-dilations 1 --keypoint-coarse-dilations 1 2 4} --out "$W/mt.safetensors" --minutes "$MIN" --seed 0 \
         --threads 2 "${RESUME[@]}"
     touch "$W/mt.safetensors.done"
 fi
