@@ -80,7 +80,8 @@ class VLAConfig:
     # Dilations of 3 x 3 convs on a coarse branch: a stride-2 conv from the 64 x 64 map to
     # 32 x 32 cells, these convs (16 channels), then bilinear upsampling added to the fine
     # map before the keypoint maps (() = off). A conv there costs a quarter of one at
-    # 64 x 64: (1,) + coarse (1, 2, 4) reach as far as (1, 2, 4, 8) at about half its cost.
+    # 64 x 64: (1,) + coarse (1, 2, 4) reach as far as (1, 2, 4, 8), a training step 1.3x
+    # faster, and placed every key point but the pot closer (docs/policy_runs.md).
     keypoint_coarse_dilations: tuple[int, ...] = ()
     # The head's context also gets the predicted key points and the normalised proprio
     # as they are: the experts move the TCP towards an object, a difference of the two
