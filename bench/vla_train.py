@@ -146,11 +146,12 @@ def stem_config(spec: str) -> VLAConfig:
     """`1,2,4,8` or `1/1,2,4` -> the default config with that keypoint stem."""
     fine, _, coarse = spec.partition("/")
     try:
-        kw = {"keypoint_dilations": tuple(int(d) for d in fine.split(",")),
-              "keypoint_coarse_dilations": tuple(int(d) for d in coarse.split(",") if d)}
-    except ValueError:
-        raise SystemExit(f"--stems: {spec!r} is not FINE[/COARSE] comma-separated dilations") from None
-    return replace(VLAConfig(), **kw)
+        return replace(VLAConfig(),
+                       keypoint_dilations=tuple(int(d) for d in fine.split(",")),
+                       keypoint_coarse_dilations=tuple(int(d) for d in coarse.split(",") if d))
+    except ValueError as exc:  # not integers, or dilations VLAConfig refuses
+        raise SystemExit(f"--stems: {spec!r} is not FINE[/COARSE] comma-separated positive "
+                         f"dilations ({exc})") from None
 
 
 def compare_stems(specs: list[str], b: int, layouts: int, rounds: int, steps: int) -> None:

@@ -203,7 +203,7 @@ def _nhwc(x: Tensor) -> Tensor:
     return x.contiguous(memory_format=torch.channels_last)
 
 
-def _block(cin: int, cout: int, groups: int) -> list[nn.Module]:
+def _block(cin: int, cout: int, groups: int = 8) -> list[nn.Module]:
     """A stride-2 4 x 4 conv halving the map's side, then GroupNorm and GELU."""
     return [nn.Conv2d(cin, cout, 4, stride=2, padding=1), nn.GroupNorm(groups, cout), nn.GELU()]
 
@@ -220,24 +220,21 @@ class VLAModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        def block(cin: int, cout: int) -> list[nn.Module]:
-            return _block(cin, cout, 8)
-
         chans = cfg.stem_channels
-        self.stem_fine = nn.Sequential(*block(3, chans[0]))  # stride 2: the keypoints' map
+        self.stem_fine = nn.Sequential(*_block(3, chans[0]))  # stride 2: the keypoints' map
         rest: list[nn.Module] = []
         for cin, cout in itertools.pairwise(chans):
-            rest += block(cin, cout)
+            rest += _block(cin, cout)
         self.stem = nn.Sequential(*rest, nn.Conv2d(chans[-1], d, 4, stride=2, padding=1))
         k = cfg.keypoints
         # Narrow (16 channels): at 64 x 64 cells a 3 x 3 conv of 32 channels cost half the
         # training rate; 16 costs about a fifth.
-        self.keypoint_stem = (nn.Sequential(*block(3, 16), *(m for dil in cfg.keypoint_dilations
+        self.keypoint_stem = (nn.Sequential(*_block(3, 16), *(m for dil in cfg.keypoint_dilations
                                                             for m in _dilated(16, dil)))
                               if cfg.keypoint_image else None)
         # Its own attribute, so that checkpoints without the branch load as they were saved.
         self.keypoint_coarse = (
-            nn.Sequential(*_block(16, 16, 4),
+            nn.Sequential(*_block(16, 16, groups=4),
                           *(m for dil in cfg.keypoint_coarse_dilations for m in _dilated(16, dil)))
             if cfg.keypoint_coarse_dilations else None)
         kp_in = 16 if cfg.keypoint_image else chans[0]

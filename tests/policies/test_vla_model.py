@@ -226,6 +226,8 @@ def test_a_coarse_branch_adds_half_size_dilated_convs_and_round_trips() -> None:
     out = m.trunk(**inp)
     assert out.key_points is not None
     torch.testing.assert_close(m.locate(img), out.key_points)
+    assert m.aux_head is not None  # both paths read the branch, not the fine stem alone
+    assert not torch.allclose(m.aux_head(m._keypoint_xy(fine)), out.key_points)
     with pytest.raises(ValueError, match="keypoint_coarse_dilations"):
         VLAConfig(**{**base, "keypoint_coarse_dilations": (1, 0)})
     with pytest.raises(ValueError, match="keypoint_image > 0"):
