@@ -154,18 +154,23 @@ def train_state_path(path: str | Path) -> Path:
 def save_train_state(path: str | Path, opt: torch.optim.AdamW, model: VLAModel,
                      progress: dict[str, Any]) -> None:
     """AdamW moments and the values of every parameter of `model` (the optimised weights,
-    not the average), by parameter name, plus `progress` as the header."""
+    not the average), by parameter name, plus `progress` as the header with each moment's
+    AdamW step count (`adam_steps`: parameters trained in one stage of a two-stage run have
+    their own, and those not updated yet have none)."""
     names = {id(p): n for n, p in model.named_parameters()}
     tensors: dict[str, torch.Tensor] = {f"param/{n}": p.detach().float().contiguous().clone()
                                         for n, p in model.named_parameters()}
+    steps: dict[str, float] = {}
     for group in opt.param_groups:
         for p in group["params"]:
             st = opt.state.get(p, {})
+            if "step" not in st:
+                continue
             for key in ("exp_avg", "exp_avg_sq"):
-                if key in st:
-                    tensors[f"{key}/{names[id(p)]}"] = st[key].detach().contiguous().clone()
-            if "step" in st:
-                progress = {**progress, "adam_step": float(st["step"])}
+                tensors[f"{key}/{names[id(p)]}"] = st[key].detach().contiguous().clone()
+            steps[names[id(p)]] = float(st["step"])
+    # adam_step: the one count that states before two-stage runs held, for older readers.
+    progress = {**progress, "adam_steps": steps, "adam_step": max(steps.values(), default=0.0)}
     out = train_state_path(path)
     tmp = out.with_name(out.name + ".tmp")
     save_file(tensors, str(tmp), metadata={_META_KEY: json.dumps(progress)})
@@ -180,8 +185,12 @@ def load_train_state(path: str | Path, opt: torch.optim.AdamW, model: VLAModel
     src = train_state_path(path)
     progress, tensors = _header(src)
     _load_params(model, tensors, src)
-    step = torch.tensor(float(progress.get("adam_step", 0.0)))
+    steps = progress.get("adam_steps")  # absent in states before two-stage runs: one count
     for name, p in model.named_parameters():
+        if steps is not None and name not in steps:
+            continue  # never updated (the trunk during stage one): AdamW starts it afresh
+        step = torch.tensor(float(steps[name] if steps is not None
+                                  else progress.get("adam_step", 0.0)))
         for key in ("exp_avg", "exp_avg_sq"):
             t = tensors.get(f"{key}/{name}")
             if t is None or t.shape != p.shape:

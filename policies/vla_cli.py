@@ -75,6 +75,14 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--layouts", type=Path, nargs="+", default=[],
                    help="rendered layout files (vlaconf-policy layouts): key-point loss on them too")
     t.add_argument("--layout-batch", type=int, default=None, help="layout frames per step")
+    t.add_argument("--keypoint-share", type=float, default=None,
+                   help="share of the budget that trains the keypoint path alone before it is "
+                        "frozen (TrainConfig.keypoint_share; 0 = end to end)")
+    t.add_argument("--correction-share", type=float, default=None,
+                   help="share of a task's draws from its --corrections steps (default: in "
+                        "proportion to their count)")
+    t.add_argument("--patch", type=int, choices=(8, 16), default=None,
+                   help="token stem patch [px]: 16 gives a quarter of the visual tokens")
     t.add_argument("--ema", type=float, default=None,
                    help="decay of the weight average the checkpoint holds (0: the last step's)")
     r = sub.add_parser("raw", help="write the optimised weights of a run, not its average")
@@ -120,6 +128,11 @@ def _model_config(args: argparse.Namespace) -> VLAConfig:
         kw.update(image_size=128, patch=16, stem_channels=(32, 64, 64))
     elif args.image_size == 64:
         kw.update(image_size=64, patch=8, stem_channels=(32, 64))
+    if args.patch is not None:
+        size = kw.get("image_size", VLAConfig().image_size)
+        kw.update(patch=args.patch, stem_channels=(32, 64) if args.patch == 8 else (32, 64, 128))
+        if size % args.patch:
+            raise ValueError(f"--patch {args.patch} does not divide the image size {size}")
     return replace(VLAConfig(), **kw)  # type: ignore[arg-type]
 
 
@@ -176,6 +189,10 @@ def main(argv: list[str] | None = None) -> int:
             cfg = replace(cfg, layout_batch=args.layout_batch)
         if args.ema is not None:
             cfg = replace(cfg, ema=args.ema)
+        if args.correction_share is not None:
+            cfg = replace(cfg, correction_share=args.correction_share)
+        if args.keypoint_share is not None:
+            cfg = replace(cfg, keypoint_share=args.keypoint_share)
         command = shlex.join(["vlaconf-policy", *(sys.argv[1:] if argv is None else argv)])
         res = train(list(args.demos), args.out, cfg, resume=args.resume, command=command,
                     corrections=list(args.corrections))

@@ -61,7 +61,8 @@ class DemoSet:
     robot: the datasets' robot_type (one per DemoSet); commanded (N, 7) f32: the joint
     target in force when step i was observed (`Observation.commanded_q`: the previous
     row's action), the measured joints where there was none (first step, after a hold) or
-    it was more than `MAX_START_GAP` away.
+    it was more than `MAX_START_GAP` away; corrected (N,) bool: the step is from a
+    `corrections` dataset (an expert intervention in an assisted rollout).
     """
 
     frames: npt.NDArray[np.uint8]
@@ -74,8 +75,11 @@ class DemoSet:
     env: F32 | None = None
     robot: str = "fr3"
     commanded: F32 | None = None
+    corrected: npt.NDArray[np.bool_] | None = None
 
     def __post_init__(self) -> None:
+        if self.corrected is None:
+            self.corrected = np.zeros(len(self.state), bool)
         if self.commanded is None:
             self.commanded = self.state[:, :7].copy()
         if self.env is None:
@@ -231,7 +235,7 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
         raise DemoFormatError(f"{', '.join(map(str, roots))}: field 'robot_type': datasets of "
                               f"several robots {sorted(robots)}; train one robot at a time")
     frames = np.empty((sum(p.length for p in picks), image_size, image_size, 3), np.uint8)
-    states, actions, envs, commands, ends, instr = [], [], [], [], [], []
+    states, actions, envs, commands, ends, instr, fixed = [], [], [], [], [], [], []
     instructions: list[str] = []
     tasks: list[str] = []
     total = 0
@@ -251,6 +255,7 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
             commands.append(c[lo:hi])
             ends.append(np.full(hi - lo, total, np.int64))
             instr.append(np.full(hi - lo, instructions.index(p.text), np.int64))
+            fixed.append(np.full(hi - lo, p.corrections))
             tasks.append(p.task)
     if not tasks:
         raise DemoFormatError(f"{', '.join(map(str, roots))}: field 'episodes': no usable "
@@ -259,4 +264,4 @@ def load_demos(roots: list[Path], image_size: int, *, camera: str = SCENE_KEY,
                    action=np.concatenate(actions), episode_end=np.concatenate(ends),
                    instruction=np.concatenate(instr), instructions=instructions, tasks=tasks,
                    env=np.concatenate(envs), robot=robots.pop(),
-                   commanded=np.concatenate(commands))
+                   commanded=np.concatenate(commands), corrected=np.concatenate(fixed))

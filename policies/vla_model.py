@@ -344,6 +344,26 @@ class VLAModel(nn.Module):
         out: Tensor = self.aux_head(self._keypoint_xy(feat))
         return out
 
+    def keypoint_path(self) -> list[nn.Module]:
+        """The modules `locate` runs: the separate keypoint stem, its coarse branch, the
+        keypoint maps and the auxiliary head (what `freeze_keypoints` freezes)."""
+        if self.keypoint_stem is None or self.aux_head is None:
+            raise ValueError("the keypoint path is separate only with keypoint_image > 0 and "
+                             "aux_points > 0 (otherwise the token stem's first block is shared)")
+        mods = [self.keypoint_stem, self.keypoint_coarse, self.keypoint_maps, self.aux_head]
+        return [m for m in mods if m is not None]
+
+    def freeze_keypoints(self) -> None:
+        """Stop training the keypoint path: its parameters get no gradient, so a trunk pass
+        runs it forward only (no backward through the 128 px stem: a training step about
+        half the cost, docs/benchmarks.md) and AdamW skips them."""
+        for m in self.keypoint_path():
+            m.requires_grad_(False)
+
+    def keypoints_frozen(self) -> bool:
+        return self.keypoint_stem is not None and not any(
+            p.requires_grad for m in self.keypoint_path() for p in m.parameters())
+
     def velocity(self, x_t: Tensor, t: Tensor, context: Tensor) -> Tensor:
         """x_t (B, H, A) noisy normalised chunk; t (B,) in [0, 1]; context (B, C) -> (B, H, A)."""
         b = x_t.shape[0]

@@ -101,6 +101,16 @@ class TrainConfig:
     # over steps the task with the fewest demo steps (the towel: 127 of 767 episodes in
     # the 2026-12-14 run, 0/20 there) got the fewest updates though it is the hardest.
     task_balance: bool = True
+    # Share of the budget (time or max_steps, as the schedule's) that trains the keypoint
+    # path alone on the key-point loss (demo frames and layouts), before it is frozen and
+    # the rest trains on the flow loss (0 = one stage, everything end to end). The 128 px
+    # keypoint stem's backward was half of a step: frozen, a step costs 0.56x
+    # (docs/benchmarks.md), so the flow head gets about 1.8x the steps of its budget.
+    keypoint_share: float = 0.0
+    # Share of each task's draws taken from its DAgger correction steps (0 = as any other
+    # step). Two rounds of 30 assisted cup rollouts were 3 % of the cup's steps: drawn in
+    # proportion, a 15-minute resume showed each correction a few times (docs/policy_runs.md).
+    correction_share: float = 0.0
     model: VLAConfig = field(default_factory=VLAConfig)
 
     def __post_init__(self) -> None:
@@ -110,6 +120,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.layout_batch must be >= 1 with layouts, got {self.layout_batch}")
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"TrainConfig.ema must be in [0, 1), got {self.ema}")
+        if not 0.0 <= self.correction_share < 1.0:
+            raise ValueError(f"TrainConfig.correction_share must be in [0, 1), got {self.correction_share}")
+        if not 0.0 <= self.keypoint_share < 1.0:
+            raise ValueError(f"TrainConfig.keypoint_share must be in [0, 1), got {self.keypoint_share}")
         if self.attention not in ATTENTION:
             raise ValueError(f"TrainConfig.attention must be one of {ATTENTION}, "
                              f"got {self.attention!r}")
@@ -138,24 +152,81 @@ def _lr(step: int, cfg: TrainConfig, frac: float) -> float:
 
 class StepSampler:
     """Draws batches of step indices of a `DemoSet`: uniformly over steps, or (balanced)
-    a task uniformly and then a step uniformly among that task's steps."""
+    a task uniformly and then a step uniformly among that task's steps. With
+    `correction_share` > 0 that share of a task's draws (of all draws, unbalanced) comes
+    from its correction steps where it has any, the rest from its other steps."""
 
-    def __init__(self, demos: DemoSet, *, balanced: bool) -> None:
+    def __init__(self, demos: DemoSet, *, balanced: bool, correction_share: float = 0.0) -> None:
         step_task = demos.step_tasks()
         self.tasks = sorted(set(demos.tasks))
         self.groups = [np.flatnonzero(step_task == name).astype(np.int64) for name in self.tasks]
         self.balanced = balanced and len(self.tasks) > 1
-        self._n = len(demos)
+        self.share = correction_share
+        fixed = demos.corrected if demos.corrected is not None else np.zeros(len(demos), bool)
+        pools = self.groups if self.balanced else [np.arange(len(demos), dtype=np.int64)]
+        # (other steps, correction steps) per pool: a pool without corrections draws as before
+        self._pools = [(g[~fixed[g]], g[fixed[g]]) if correction_share > 0 and fixed[g].any()
+                       and (~fixed[g]).any() else (g, g[:0]) for g in pools]
 
     def draw(self, rng: np.random.Generator, n: int) -> npt.NDArray[np.int64]:
-        if not self.balanced:
-            return rng.integers(0, self._n, size=n)
-        which = rng.integers(0, len(self.groups), size=n)
+        # Without a correction share the draws are the same as before it existed (seeds of
+        # documented runs reproduce them).
+        which = (rng.integers(0, len(self._pools), size=n) if len(self._pools) > 1
+                 else np.zeros(n, np.int64))
+        fix = rng.random(n) < self.share if self.share > 0 else np.zeros(n, bool)
         out = np.empty(n, np.int64)
-        for k, steps in enumerate(self.groups):
-            hit = which == k
-            out[hit] = steps[rng.integers(0, len(steps), size=int(hit.sum()))]
+        for k, (plain, fixes) in enumerate(self._pools):
+            mine = which == k
+            to_fix = mine & fix if len(fixes) else np.zeros(n, bool)
+            for pool, hit in ((plain, mine & ~to_fix), (fixes, to_fix)):
+                if hit.any():
+                    out[hit] = pool[rng.integers(0, len(pool), size=int(hit.sum()))]
         return out
+
+
+@dataclass
+class KeypointStage:
+    """The two-stage schedule of `TrainConfig.keypoint_share`. Stage one (the keypoint path
+    alone) lasts while the run's budget share `frac` < `share` and the path is not frozen;
+    `frozen_at` is the step it was frozen at (from the checkpoint on resume, where it stays
+    frozen). Each stage has its own warm-up and cosine over its part of the budget."""
+
+    share: float
+    frozen_at: int | None = None
+    switch_step: int | None = None  # this run's first step of stage two (its warm-up's start)
+    switch_frac: float = 0.0
+
+    def stage_one(self, frac: float) -> bool:
+        return self.share > 0.0 and self.frozen_at is None and frac < self.share
+
+    def switch(self, step: int, frac: float) -> bool:
+        """True once: on the first step of stage two in a run that began in stage one."""
+        if self.share <= 0.0 or self.frozen_at is not None or frac < self.share:
+            return False
+        self.frozen_at, self.switch_step, self.switch_frac = step, step, frac
+        return True
+
+    def lr(self, step: int, cfg: TrainConfig, frac: float) -> float:
+        if self.stage_one(frac):
+            return _lr(step, cfg, frac / self.share)
+        if self.switch_step is not None:  # stage two began in this run: warm-up and cosine
+            return _lr(step - self.switch_step, cfg,
+                       (frac - self.switch_frac) / max(1e-9, 1.0 - self.switch_frac))
+        return _lr(step, cfg, frac)
+
+
+def _keypoint_stage(cfg: TrainConfig, model: VLAModel, demos: DemoSet,
+                    provenance: dict[str, Any]) -> KeypointStage:
+    frozen_at = provenance.get("keypoints_frozen_at")
+    stage = KeypointStage(cfg.keypoint_share, None if frozen_at is None else int(frozen_at))
+    if stage.share > 0.0 or stage.frozen_at is not None:
+        model.keypoint_path()  # refuses a model without a separate keypoint path
+        if demos.env is None or not np.isfinite(demos.env).any():
+            raise ValueError("--keypoint-share needs demos with observation.environment_state "
+                             "(stage one trains on their key points)")
+    if stage.frozen_at is not None:
+        model.freeze_keypoints()
+    return stage
 
 
 def chunk_kinematics(mcfg: VLAConfig, robot: str) -> TcpKinematics | None:
@@ -183,6 +254,24 @@ def _layout_batcher(cfg: TrainConfig, mcfg: VLAConfig, norm: Normaliser,
                          "normaliser has no key-point statistics)")
     env = norm.norm_env(lay.env)[:, : 3 * mcfg.aux_points]
     return LayoutBatcher(lay, env, input_size=mcfg.input_size)
+
+
+def _step_loss(model: VLAModel, b: dict[str, torch.Tensor], cfg: TrainConfig,
+               gen: torch.Generator, layouts: LayoutBatcher | None, rng: np.random.Generator,
+               *, keypoints_only: bool) -> torch.Tensor:
+    """One step's loss: the flow loss (+ the key-point loss of the demo frames and layouts
+    while the keypoint path trains), or in stage one the key-point loss alone."""
+    frozen = model.keypoints_frozen()
+    if keypoints_only:
+        loss = key_point_loss(model.locate(b["image"]), b["env"])
+    else:
+        loss = model.loss(b["image"], b["words"], b["word_mask"], b["state"], b["actions"],
+                          b["action_valid"], generator=gen, flow_samples=cfg.flow_samples,
+                          env=None if frozen else b.get("env"), aux_weight=cfg.aux_weight)
+    if layouts is not None and not frozen:
+        img, env = layouts.batch(rng, cfg.layout_batch)
+        loss = loss + cfg.layout_weight * key_point_loss(model.locate(img), env)
+    return loss
 
 
 def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = False,
@@ -223,7 +312,8 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                       shift=cfg.shift_px, space=space, aux_points=model.cfg.aux_points)
     rng = np.random.default_rng(cfg.seed + step0)
     layouts = _layout_batcher(cfg, model.cfg, norm, demos.tasks)
-    sampler = StepSampler(demos, balanced=cfg.task_balance)
+    sampler = StepSampler(demos, balanced=cfg.task_balance, correction_share=cfg.correction_share)
+    stage = _keypoint_stage(cfg, model, demos, provenance)
     gen = torch.Generator().manual_seed(cfg.seed + step0)
     history = [*provenance.get("history", []), {"command": command, "from_step": step0}]
     provenance.update({"command": command, "history": history, "seed": cfg.seed,
@@ -237,6 +327,8 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "layout_frames": 0 if layouts is None else len(layouts.frames),
                        "layout_batch": cfg.layout_batch, "layout_weight": cfg.layout_weight,
                        "ema": cfg.ema, "weights": "ema" if average is not None else "raw",
+                       "keypoint_share": cfg.keypoint_share,
+                       "correction_share": cfg.correction_share,
                        "steps_per_task": {t: len(g) for t, g in
                                           zip(sampler.tasks, sampler.groups, strict=True)}})
 
@@ -268,17 +360,17 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
             now = time.perf_counter()
             frac = max((now - start) / (deadline - start) if cfg.minutes is not None else 0.0,
                        (step - step0) / cfg.max_steps if cfg.max_steps else 0.0)
+            if stage.switch(step, frac):
+                model.freeze_keypoints()
+                provenance["keypoints_frozen_at"] = step
+                if average is not None:  # the trunk and head start training now: warm up
+                    average.updates = 0
             for g in opt.param_groups:
-                g["lr"] = _lr(step, cfg, frac)
+                g["lr"] = stage.lr(step, cfg, frac)
             with (attention_context(cfg.attention),
                   torch.autocast("cpu", dtype=torch.bfloat16, enabled=bool(cfg.bf16))):
-                loss = model.loss(b["image"], b["words"], b["word_mask"], b["state"],
-                                  b["actions"], b["action_valid"], generator=gen,
-                                  flow_samples=cfg.flow_samples, env=b.get("env"),
-                                  aux_weight=cfg.aux_weight)
-                if layouts is not None:
-                    img, env = layouts.batch(rng, cfg.layout_batch)
-                    loss = loss + cfg.layout_weight * key_point_loss(model.locate(img), env)
+                loss = _step_loss(model, b, cfg, gen, layouts, rng,
+                                  keypoints_only=stage.stage_one(frac))
             opt.zero_grad(set_to_none=True)
             loss.backward()  # type: ignore[no-untyped-call]  # the forward's kernel picks its own
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -288,7 +380,8 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
             losses.append(float(loss.detach()))
             step += 1
             rate = (step - step0) * cfg.batch / (time.perf_counter() - start)
-            bar.update(job, advance=1, description=f"step {step} loss "
+            label = "keypoints " if stage.stage_one(frac) else ""
+            bar.update(job, advance=1, description=f"{label}step {step} loss "
                        f"{np.mean(losses[-20:]):.4f} {rate:.0f} samples/s")
             if time.perf_counter() - last_save > cfg.save_every_s:
                 checkpoint(step, float(progress["elapsed_s"]) + time.perf_counter() - start)

@@ -190,6 +190,7 @@ def test_corrections_keep_only_intervention_runs(tmp_path: Path, demo_dir: Path)
     base = load_demos([demo_dir], 32)
     assert len(d) == len(base) + 3 + 4
     extra = slice(len(base), None)
+    assert d.corrected is not None and not d.corrected[:len(base)].any() and d.corrected[extra].all()
     np.testing.assert_allclose(d.state[extra][:3, 0], [0.02, 0.03, 0.04], atol=1e-6)
     np.testing.assert_allclose(d.state[extra][3:, 0], [0.1, 0.11, 0.12, 0.13], atol=1e-6)
     # the frames land in the single frame array beside their own rows (grey level 20 i)

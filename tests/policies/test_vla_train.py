@@ -33,6 +33,29 @@ def test_balanced_draws_give_the_smallest_task_its_share() -> None:
     assert set(balanced.tolist()) == set(range(100))
 
 
+def test_a_correction_share_draws_that_share_of_a_task_from_its_corrections() -> None:
+    # cup: 90 plain steps and 10 correction steps; towel: 10 plain steps, no corrections.
+    d = demos([40, 50, 10, 10], ["cup_on_table", "cup_on_table", "fold_towel", "cup_on_table"])
+    d.corrected = np.arange(110) >= 100
+    rng = np.random.default_rng(0)
+    for balanced in (True, False):
+        draws = StepSampler(d, balanced=balanced, correction_share=0.3).draw(rng, 40_000)
+        tasks = d.step_tasks()[draws]
+        # balanced: 30 % of the cup's draws (10 of its 100 steps); otherwise of all draws
+        pool = draws[tasks == "cup_on_table"] if balanced else draws
+        assert abs((pool >= 100).mean() - 0.3) < 0.02
+        assert set(draws[tasks == "fold_towel"].tolist()) == set(range(90, 100))
+        assert set(draws.tolist()) == set(range(110))
+    # Without a share, the draws are those of a sampler that knows nothing of corrections.
+    plain = demos([40, 50, 10, 10], ["cup_on_table", "cup_on_table", "fold_towel", "cup_on_table"])
+    for balanced in (True, False):
+        a = StepSampler(d, balanced=balanced).draw(np.random.default_rng(1), 500)
+        b = StepSampler(plain, balanced=balanced).draw(np.random.default_rng(1), 500)
+        assert a.tolist() == b.tolist()
+    with pytest.raises(ValueError, match="correction_share must be in"):
+        TrainConfig(correction_share=1.0)
+
+
 def test_step_tasks_name_each_steps_episode_task() -> None:
     d = demos([3, 2, 1], ["cup_on_table", "fold_towel", "cup_on_table"])
     assert d.step_tasks().tolist() == ["cup_on_table"] * 3 + ["fold_towel"] * 2 + ["cup_on_table"]
