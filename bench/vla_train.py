@@ -36,6 +36,12 @@ steps of that model on fixed random tensors, and prints `vla_train_loop_step_ms=
 `vla_train_bench_step_ms=` and `vla_train_loop_overhead=<loop / bench>`: what the loop adds
 to the model's own step. Demo loading is outside both.
 
+`--stages` instead times the steps of two-stage training (`vlaconf-policy train
+--keypoint-share`) against the end-to-end step of the same stem in the same run: stage one
+(the keypoint path alone on the demo frames' and `--layouts` frames' key points), stage two
+(the path frozen, so forward only, and no layouts) with 8 and with 16 px patches. Prints
+`vla_train_step_ms_<variant>=<ms>` and `vla_train_stage_cost_<variant>=<it / end-to-end>`.
+
 `--profile` instead runs `--steps` steps of the variant training would pick on this CPU
 (`math`, bf16 only where native) under torch.profiler and prints where a step goes:
 `vla_train_profile_step_ms=<ms>` and, per operator by self CPU time,
@@ -70,12 +76,19 @@ def batch(cfg: VLAConfig, b: int, layouts: int = 0) -> dict[str, torch.Tensor]:
 
 
 def step_ms(model: VLAModel, opt: torch.optim.Optimizer, data: dict[str, torch.Tensor],
-            backend: str, bf16: bool) -> float:
+            backend: str, bf16: bool, *, keypoints_only: bool = False) -> float:
+    """One optimiser step [ms]: the flow loss (+ key points while the keypoint path trains,
+    + layouts where `data` has them), or with `keypoints_only` the key-point loss alone
+    (`TrainConfig.keypoint_share`'s stage one)."""
     t0 = time.perf_counter()
     with attention_context(backend), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        loss = model.loss(data["image"], data["words"], data["word_mask"], data["state"],
-                          data["actions"], data["action_valid"], flow_samples=4, env=data["env"])
-        if "layout_image" in data:
+        if keypoints_only:
+            loss = key_point_loss(model.locate(data["image"]), data["env"])
+        else:
+            loss = model.loss(data["image"], data["words"], data["word_mask"], data["state"],
+                              data["actions"], data["action_valid"], flow_samples=4,
+                              env=None if model.keypoints_frozen() else data["env"])
+        if "layout_image" in data and not model.keypoints_frozen():
             loss = loss + key_point_loss(model.locate(data["layout_image"]), data["layout_env"])
     opt.zero_grad(set_to_none=True)
     loss.backward()  # type: ignore[no-untyped-call]  # the forward's kernel picks its backward
@@ -103,6 +116,8 @@ def main() -> None:
                    help="demo directories: time the real training loop against the bench step")
     p.add_argument("--layout-file", type=Path, default=None,
                    help="with --loop: rendered layouts (vlaconf-policy layouts)")
+    p.add_argument("--stages", action="store_true",
+                   help="time two-stage training's steps against the end-to-end step")
     p.add_argument("--profile", action="store_true",
                    help="profile the variant training picks here instead of timing all three")
     a = p.parse_args()
@@ -114,6 +129,9 @@ def main() -> None:
     cfg = replace(VLAConfig(), **{k: tuple(v) for k, v in (("keypoint_dilations", a.dilations),
                                                           ("keypoint_coarse_dilations",
                                                            a.coarse_dilations)) if v})
+    if a.stages:
+        compare_stages(cfg, a.batch, a.layouts, a.rounds, a.steps)
+        return
     if a.loop:
         compare_loop(cfg, a.loop, a.layout_file, a.batch, a.steps)
         return
@@ -177,6 +195,38 @@ def compare_stems(specs: list[str], b: int, layouts: int, rounds: int, steps: in
         print(f"vla_train_stem_speedup_{name}={base / ms:.3f}")
     print(f"# {rounds} rounds x {steps} steps per stem, batch {b}, {layouts} layout frames, "
           f"{'bf16' if bf16 else 'fp32'}, math attention, baseline {specs[0]}")
+
+
+def compare_stages(cfg: VLAConfig, b: int, layouts: int, rounds: int, steps: int) -> None:
+    """`TrainConfig.keypoint_share`'s steps against the end-to-end one, in alternating rounds:
+    stage one (the keypoint path alone, demo frames and layouts), stage two (the path
+    frozen, no layouts) with 8 px patches (64 visual tokens) and with 16 px (16)."""
+    bf16 = native_bf16()
+    p16 = replace(cfg, patch=16, stem_channels=(32, 64, 128))
+    variants = {"end_to_end": (cfg, False, False), "keypoints_alone": (cfg, False, True),
+                "frozen": (cfg, True, False), "frozen_patch16": (p16, True, False)}
+    runs = []
+    for name, (c, frozen, alone) in variants.items():
+        torch.manual_seed(0)
+        model = VLAModel(c).train()
+        if frozen:
+            model.freeze_keypoints()
+        data = batch(c, b, 0 if frozen else layouts)
+        runs.append((name, model, torch.optim.AdamW(model.parameters(), lr=1e-4), data, alone))
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    for _ in range(rounds):
+        for name, model, opt, data, alone in runs:
+            step_ms(model, opt, data, "math", bf16, keypoints_only=alone)  # warm-up
+            times[name] += [step_ms(model, opt, data, "math", bf16, keypoints_only=alone)
+                            for _ in range(steps)]
+    med = {k: statistics.median(v) for k, v in times.items()}
+    for name, ms in med.items():
+        print(f"vla_train_step_ms_{name}={ms:.1f}")
+        print(f"vla_train_stage_cost_{name}={ms / med['end_to_end']:.3f}")
+    print(f"# {rounds} rounds x {steps} steps each, batch {b}, {layouts} layout frames (not in "
+          f"the frozen steps), {'bf16' if bf16 else 'fp32'}, keypoint dilations "
+          f"{cfg.keypoint_dilations}, coarse {cfg.keypoint_coarse_dilations}; cost = step / "
+          "end-to-end step")
 
 
 def compare_loop(cfg: VLAConfig, demos: list[Path], layout_file: Path | None, b: int,
