@@ -10,7 +10,9 @@
 # (0..EPISODES-1) per task. The demo counts are CUP_PLAIN, CUP_DART, DUCK_PLAIN, DUCK_DART,
 # TOWEL_PLAIN, TOWEL_DART (defaults below, the 2026-12-21 and 12-23 runs'), the layouts per
 # task LAYOUTS (default 600), the keypoint stem's options STEM (default the coarse branch,
-# docs/policy_runs.md "The coarse branch"; the 2026-12-23 runs': "--keypoint-dilations 1 2 4 8").
+# docs/policy_runs.md "The coarse branch"; the 2026-12-23 runs': "--keypoint-dilations 1 2 4 8"),
+# and the schedule's SCHEDULE (default two-stage training with 16 px patches,
+# docs/policy_runs.md "Two-stage training"; "" trains end to end as before 2026-12-24 evening).
 # A finished stage leaves OUT.done and is skipped when the chain runs again; a
 # stopped collection goes on from the seeds it has recorded, a stopped training resumes (`vlaconf-policy train --resume`,
 # a fresh cosine schedule over the budget given).
@@ -57,7 +59,8 @@ if [ ! -f "$W/mt.safetensors.done" ]; then
     RESUME=()
     [ -f "$W/mt.safetensors.train.safetensors" ] && RESUME=(--resume)
     $BIN/vlaconf-policy train --demos "${DEMOS[@]}" --layouts "$W/layouts.npz" \
-        ${STEM:---keypoint-dilations 1 --keypoint-coarse-dilations 1 2 4} --out "$W/mt.safetensors" --minutes "$MIN" --seed 0 \
+        ${STEM:---keypoint-dilations 1 --keypoint-coarse-dilations 1 2 4} \
+        ${SCHEDULE---keypoint-share 0.3 --patch 16} --out "$W/mt.safetensors" --minutes "$MIN" --seed 0 \
         --threads 2 "${RESUME[@]}"
     touch "$W/mt.safetensors.done"
 fi
