@@ -220,7 +220,10 @@ def _keypoint_stage(cfg: TrainConfig, model: VLAModel, demos: DemoSet,
     frozen_at = provenance.get("keypoints_frozen_at")
     stage = KeypointStage(cfg.keypoint_share, None if frozen_at is None else int(frozen_at))
     if stage.share > 0.0 or stage.frozen_at is not None:
-        model.keypoint_path()  # refuses a model without a separate keypoint path
+        try:
+            model.keypoint_path()
+        except ValueError as exc:  # a model whose keypoints come from the token stem
+            raise ValueError(f"--keypoint-share (TrainConfig.keypoint_share): {exc}") from None
         if demos.env is None or not np.isfinite(demos.env).any():
             raise ValueError("--keypoint-share needs demos with observation.environment_state "
                              "(stage one trains on their key points)")

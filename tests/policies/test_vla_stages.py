@@ -75,7 +75,7 @@ def test_stage_one_trains_the_keypoint_path_alone_then_it_stays_frozen(
 
 def test_stage_one_needs_a_separate_keypoint_path_and_key_points(
         tmp_path: Path, env_demos: Path, demo_dir: Path) -> None:
-    with pytest.raises(ValueError, match="keypoint_image > 0 and aux_points > 0"):
+    with pytest.raises(ValueError, match=r"--keypoint-share .*keypoint_image > 0 and aux_points > 0"):
         train([env_demos], tmp_path / "a.safetensors", replace(_cfg(1, 0.5), model=TINY))
     with pytest.raises(ValueError, match="observation.environment_state"):
         train([demo_dir], tmp_path / "b.safetensors", _cfg(1, 0.5))
