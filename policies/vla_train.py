@@ -104,8 +104,8 @@ class TrainConfig:
     # Share of the budget (time or max_steps, as the schedule's) that trains the keypoint
     # path alone on the key-point loss (demo frames and layouts), before it is frozen and
     # the rest trains on the flow loss (0 = one stage, everything end to end). The 128 px
-    # keypoint stem's backward was half of a step: frozen, a step costs 0.56x
-    # (docs/benchmarks.md), so the flow head gets about 1.8x the steps of its budget.
+    # keypoint stem's backward and the layouts were 40 % of a step: frozen, a step costs
+    # 0.60x, 0.36x with 16 px patches (docs/benchmarks.md, "Two-stage training").
     keypoint_share: float = 0.0
     # Share of each task's draws taken from its DAgger correction steps (0 = as any other
     # step). Two rounds of 30 assisted cup rollouts were 3 % of the cup's steps: drawn in
