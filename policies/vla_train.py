@@ -282,6 +282,8 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
     """Train on every usable episode under `demo_dirs` and the intervention runs of the
     assisted rollouts under `corrections` (DAgger); write `out` (and its train state)."""
     fixes = tuple(corrections or ())
+    if cfg.correction_share > 0 and not fixes:  # it would silently draw as without it
+        raise ValueError("--correction-share needs --corrections (assisted rollouts to draw from)")
     torch.manual_seed(cfg.seed)
     if resume and out.is_file():
         loaded = ck.load(out)

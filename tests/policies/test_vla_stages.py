@@ -79,6 +79,8 @@ def test_stage_one_needs_a_separate_keypoint_path_and_key_points(
         train([env_demos], tmp_path / "a.safetensors", replace(_cfg(1, 0.5), model=TINY))
     with pytest.raises(ValueError, match="observation.environment_state"):
         train([demo_dir], tmp_path / "b.safetensors", _cfg(1, 0.5))
+    with pytest.raises(ValueError, match="--correction-share needs --corrections"):
+        train([env_demos], tmp_path / "c.safetensors", replace(_cfg(1, 0.0), correction_share=0.3))
     with pytest.raises(ValueError, match="keypoint_share must be in"):
         _cfg(1, 1.0)
 
