@@ -6,7 +6,8 @@
     python -m vlaconf.policies.vla_cli raw CKPT --out OUT
         (the optimised weights of CKPT's run, from its train state, not the average)
     python -m vlaconf.policies.vla_cli layouts --tasks T [T ...] --count N --out FILE [--seed S]
-        [--size PX]    (rendered scene layouts for the key-point loss, vla_layouts.py)
+        [--size PX] [--articulated-share P]    (rendered scene layouts for the key-point
+        loss, vla_layouts.py)
     python -m vlaconf.policies.vla_cli info CKPT
     python -m vlaconf.policies.vla_cli serve --policy CKPT [--host H] [--port P] [--flow-steps N]
         [--threads T]    (openpi's websocket protocol, docs/openpi.md)
@@ -94,6 +95,9 @@ def _parser() -> argparse.ArgumentParser:
     lay.add_argument("--seed", type=int, default=100_000,
                      help="first reset seed (default apart from the demos' 1000-9999)")
     lay.add_argument("--size", type=int, default=128, help="frame size [px]: the model's input")
+    lay.add_argument("--articulated-share", type=float, default=0.0,
+                     help="share of layouts in an articulated state a reset never draws "
+                          "(the duck's lid open at a random angle; 0: as reset)")
     lay.add_argument("--out", type=Path, required=True, help="output file (.npz)")
     i = sub.add_parser("info", help="print a checkpoint's header")
     i.add_argument("checkpoint", type=Path)
@@ -141,8 +145,11 @@ def _layouts(args: argparse.Namespace) -> int:
         raise ValueError(f"--count must be >= 1, got {args.count}")
     if args.size not in (64, 128):
         raise ValueError(f"--size must be a model input size (64 or 128), got {args.size}")
+    if not 0.0 <= args.articulated_share <= 1.0:
+        raise ValueError(f"--articulated-share must be in [0, 1], got {args.articulated_share}")
     seeds = list(range(args.seed, args.seed + args.count))
-    lay = Layouts.concat([render_layouts(t, seeds, args.size) for t in args.tasks])
+    lay = Layouts.concat([render_layouts(t, seeds, args.size, articulated_share=args.articulated_share)
+                          for t in args.tasks])
     lay.save(args.out)
     print(f"layouts={len(lay)} tasks={','.join(args.tasks)} size={args.size} out={args.out}")
     return 0

@@ -13,7 +13,13 @@ occludes the scene as it does in a demo; the reset's `mj_forward`, no physics), 
 stream frame (`MujocoCamera.render_current`, the task's camera noise included), area-resized
 to the recorded video size and then to the model input as demo frames are
 (`vla_data.resize`), and the task's key points (`sim/key_points.py`, m, world frame).
-Not reproduced: the video codec's artefacts on recorded demo frames.
+With `articulated_share` p, a seeded share p of the layouts also gets the task's
+`layout_variant` (`SimWorld.vary_layout`): the duck's lid at a uniform angle, where a reset
+always closes it, so the path sees the open-lid scenes of the task's second half in
+thousands of layouts rather than the demos' few hundred (it placed the duck 1.1 cm off with
+the lid closed and 1.7 cm, 5.6 cm at the 90th percentile, with it open: docs/policy_runs.md).
+Not reproduced: the video codec's artefacts on recorded demo frames; states only physics
+makes (a lifted towel, a held duck).
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ TCP_LOW = np.array([0.30, -0.32, 0.05])
 TCP_HIGH = np.array([0.72, 0.32, 0.45])
 YAW_RANGE = 0.9  # [rad] hand yaw about world z either side of home's
 _POSE_SALT = 0x1A70  # the pose stream is seeded apart from the task's own randomisation
+_VARIANT_SALT = 0x1A71  # so is the articulated variant: share 0 renders what it did before
 
 
 class LayoutsError(ValueError):
@@ -114,9 +121,12 @@ def _random_pose(ik: object, rest: npt.NDArray[np.float64], down: npt.NDArray[np
 
 
 def render_layouts(task_name: str, seeds: Sequence[int], size: int, *,
-                   progress: bool = True) -> Layouts:
+                   articulated_share: float = 0.0, progress: bool = True) -> Layouts:
     """One frame (`size` px square) and the key points of each seed's layout of `task_name`
-    (about 0.15 s a layout on one core here)."""
+    (about 0.15 s a layout on one core here); a seeded `articulated_share` of them in the
+    task's `layout_variant` (the same seeds and share draw the same layouts)."""
+    if not 0.0 <= articulated_share <= 1.0:
+        raise LayoutsError(f"articulated share must be in [0, 1], got {articulated_share}")
     from vlaconf.drivers.description import load_robot
     from vlaconf.drivers.mujoco_camera import MujocoCamera
     from vlaconf.policies.ik import PoseIK
@@ -142,6 +152,9 @@ def render_layouts(task_name: str, seeds: Sequence[int], size: int, *,
             for i, seed in enumerate(seeds):
                 q = _random_pose(ik, robot.home, down, np.random.default_rng([int(seed), _POSE_SALT]))
                 world.reset(int(seed), start_pose=q)  # the layout an episode of this seed has
+                variant = np.random.default_rng([int(seed), _VARIANT_SALT])
+                if variant.random() < articulated_share:
+                    world.vary_layout(variant)
                 rgb = cam.render_current().rgb
                 small = np.asarray(cv2.resize(rgb, record, interpolation=cv2.INTER_AREA), np.uint8)
                 frames[i] = resize(small, size)

@@ -87,6 +87,9 @@ class CupOnTable:
         """Cup centre [m] and rotation matrix (3x3) in the world frame."""
         return data.xpos[self._cup_body].copy(), data.xmat[self._cup_body].reshape(3, 3).copy()
 
+    def layout_variant(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
+        """Nothing: a rigid cup has no state a reset does not draw, other than held."""
+
     def privileged(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """`cup_pos` (3,) [m] and `cup_rot` (9,) row-major, world frame."""
         pos, rot = self.cup_pose(data)

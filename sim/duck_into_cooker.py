@@ -174,6 +174,11 @@ class DuckIntoCooker:
         for gid in self._duck_tinted:
             self._model.geom_rgba[gid] = d.colors[self.color_index]
 
+    def layout_variant(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
+        """The lid at a uniform angle from closed to its stop: every episode swings it
+        open, and a reset only ever draws it closed."""
+        data.qpos[self._lid_qpos] = rng.uniform(0.0, math.radians(self._config.cooker.lid_max_open_deg))
+
     def pot_pose(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         """Pot frame origin [m] and rotation (3x3), world frame."""
         return data.xpos[self._pot].copy(), data.xmat[self._pot].reshape(3, 3).copy()

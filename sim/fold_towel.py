@@ -210,6 +210,9 @@ class FoldTowel:
         verts: np.ndarray = data.flexvert_xpos[adr : adr + self._n * self._n][self._order]
         return verts.copy()
 
+    def layout_variant(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
+        """Nothing: a lifted or folded towel is a cloth state only physics produces."""
+
     def privileged(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """`towel_verts` (n*n, 3) [m] row-major; `towel_corners` (4, 3): grid corners 00, 0n,
         n0, nn; `towel_touched` (1,): 1.0 while a finger touches the towel."""

@@ -4,7 +4,9 @@ A task is built in two phases: `build` adds its bodies to the `MjSpec` before
 compilation; `bind` looks up ids in the compiled model. `randomize` runs at every
 reset with the episode's seeded generator, `evaluate` every control step (so the
 first-success step is known), `privileged` gives scripted experts the object
-state they read (copied, so it can leave the lock).
+state they read (copied, so it can leave the lock). `layout_variant` sets, for a rendered
+layout only (`policies/vla_layouts.py`), a seeded articulated state that episodes pass
+through but a reset never draws (the duck's open lid), positions only, no physics.
 """
 
 from __future__ import annotations
@@ -36,3 +38,5 @@ class Task(Protocol):
     def evaluate(self, data: mujoco.MjData) -> TaskStatus: ...
 
     def privileged(self, data: mujoco.MjData) -> dict[str, np.ndarray]: ...
+
+    def layout_variant(self, data: mujoco.MjData, rng: np.random.Generator) -> None: ...

@@ -107,6 +107,13 @@ class SimWorld:
         for hook in self._reset_hooks:
             hook()
 
+    def vary_layout(self, rng: np.random.Generator) -> None:
+        """After a reset, for a rendered layout only: the task's `layout_variant` (an
+        articulated state episodes reach, the duck's open lid), then `mj_forward`."""
+        with self.lock:
+            self.task.layout_variant(self.data, rng)
+            mujoco.mj_forward(self.model, self.data)
+
     def _finger_joints(self) -> list[int]:
         m = self.model
         fingers = {m.body(b).id for b in self.handles.finger_bodies}

@@ -66,3 +66,29 @@ def test_cli_renders_a_file_and_names_bad_arguments(tmp_path: Path,
     assert "no tasks config named 'nope'" in capsys.readouterr().err
     assert main(["layouts", "--tasks", "cup_on_table", "--count", "0", "--out", str(out)]) == 2
     assert "--count must be >= 1" in capsys.readouterr().err
+    assert main(["layouts", "--tasks", "cup_on_table", "--count", "2",
+                 "--articulated-share", "1.5", "--out", str(out)]) == 2
+    assert "--articulated-share must be in [0, 1], got 1.5" in capsys.readouterr().err
+
+
+def test_articulated_share_opens_the_duck_lid_and_keeps_the_layout() -> None:
+    seeds = [11, 12, 13]
+    closed = render_layouts("duck_into_cooker", seeds, 64, progress=False)
+    opened = render_layouts("duck_into_cooker", seeds, 64, articulated_share=1.0, progress=False)
+    again = render_layouts("duck_into_cooker", seeds, 64, articulated_share=1.0, progress=False)
+    duck, knob, pot = slice(0, 3), slice(3, 6), slice(6, 9)
+    np.testing.assert_array_equal(closed.env[:, duck], opened.env[:, duck])  # same layout
+    np.testing.assert_array_equal(closed.env[:, pot], opened.env[:, pot])
+    moved = np.linalg.norm(opened.env[:, knob] - closed.env[:, knob], axis=1)
+    assert (moved > 0.005).all()  # the knob swings with the lid
+    assert (opened.env[:, 5] > closed.env[:, 5] - 0.2).all()  # on its arc, not at the origin
+    assert not np.array_equal(opened.frames, closed.frames)  # and the frame shows it
+    np.testing.assert_array_equal(opened.frames, again.frames)  # seeded: it replays
+    with pytest.raises(LayoutsError, match="articulated share must be in"):
+        render_layouts("duck_into_cooker", seeds, 64, articulated_share=-0.1, progress=False)
+
+
+def test_articulated_share_changes_nothing_for_the_cup(cup_layouts: Layouts) -> None:
+    same = render_layouts("cup_on_table", [5, 6, 5], 64, articulated_share=1.0, progress=False)
+    np.testing.assert_array_equal(same.frames, cup_layouts.frames)
+    np.testing.assert_array_equal(same.env, cup_layouts.env)

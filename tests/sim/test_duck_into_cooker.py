@@ -212,6 +212,26 @@ def test_privileged_state(world: SimWorld) -> None:
     assert world.privileged_state()["duck_pos"][0] != 99.0
 
 
+def test_layout_variant_opens_the_lid_within_its_stop(world: SimWorld,
+                                                      task: DuckIntoCookerConfig) -> None:
+    stop = np.radians(task.cooker.lid_max_open_deg)
+    angles = []
+    for seed in range(8):
+        world.reset(seed)
+        before = world.privileged_state()
+        world.vary_layout(np.random.default_rng(seed))
+        after = world.privileged_state()
+        angles.append(float(after["lid_angle"][0]))
+        np.testing.assert_array_equal(after["duck_pos"], before["duck_pos"])
+        # The knob is where the hinge puts it (mj_forward ran): on the arc about the hinge.
+        r0 = np.linalg.norm(before["knob_pos"] - before["hinge_pos"])
+        r1 = np.linalg.norm(after["knob_pos"] - after["hinge_pos"])
+        assert r1 == pytest.approx(r0, abs=1e-6)
+    assert min(angles) >= 0.0 and max(angles) <= stop and max(angles) - min(angles) > 0.5
+    world.reset(0)
+    assert world.privileged_state()["lid_angle"][0] == 0.0  # a reset closes it again
+
+
 # --- config errors -------------------------------------------------------------------------
 
 def write_variant(tmp_path: Path, change: Any) -> Path:
