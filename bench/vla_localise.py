@@ -7,7 +7,9 @@ pot; the towel's four corners) from the keypoint coordinates. It is trained with
 policy, so its error on held-out demo frames says whether the visual stem can place what
 the chunks must reach, without running an episode. Prints, per task and key point,
 `localise_<task>_<point>_cm=<median |error| [cm]>` (3-D Euclidean, world frame) over every
-`--every`-th frame of the demos, and `localise_<task>_cm=` the median over the task's points.
+`--every`-th frame of the demos, and `localise_<task>_cm=` the median over the task's points;
+for the duck also by the task's stage, `localise_duck_into_cooker_duck_<stage>_cm=` with its
+90th percentile (stages `lid_closed`, `lid_open`, `lifted`).
 """
 
 from __future__ import annotations
@@ -76,6 +78,23 @@ def main() -> None:
                 print(f"localise_{task}_{name}_cm={medians[-1]:.2f}")
         if medians:
             print(f"localise_{task}_cm={float(np.median(medians)):.2f}")
+        if task == "duck_into_cooker":
+            by_stage(pred[rows], truth[rows])
+
+
+def by_stage(pred: np.ndarray, truth: np.ndarray) -> None:
+    """The duck's error by the task's stage, told from the true key points: lid closed (the
+    knob within 2 cm of its lowest height over the frames), lid open with the duck on the
+    table, duck lifted (more than 3 cm up, in the hand); median and 90th percentile [cm]."""
+    knob_z, duck_z = truth[:, 1, 2], truth[:, 0, 2]
+    opened = knob_z > np.nanmin(knob_z) + 0.02
+    lifted = duck_z > 0.03
+    err = np.linalg.norm(pred[:, 0] - truth[:, 0], axis=1) * 100
+    for name, rows in (("lid_closed", ~opened & ~lifted), ("lid_open", opened & ~lifted),
+                       ("lifted", lifted)):
+        if rows.any():
+            print(f"localise_duck_into_cooker_duck_{name}_cm={np.median(err[rows]):.2f} "
+                  f"p90={np.percentile(err[rows], 90):.2f} frames={int(rows.sum())}")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,131 @@
+"""Built-in VLA: a per-chunk trace of one seeded episode, to see where it goes wrong.
+
+    python bench/vla_trace.py --checkpoint CKPT --task duck_into_cooker --seed 9 [--every 1]
+                              [--json OUT.jsonl]
+
+Runs one lockstep episode of the standard suite through the real control loop (as
+`bench/policy.py` does) and prints one line per inference (every `--every`-th): the control
+step, the TCP [m, world], the gripper width [m] and command, the chunk's closure every 4th row,
+the phase the task's scripted expert would be in from the same observation (its `phase`,
+computed on a copy of the observation; the expert does not act), and for each task key
+point (`sim/key_points.py`) the TCP minus the point and the auxiliary head's error
+(prediction minus truth) [m]. The last line is the task's final judged state.
+`--json` also writes the rows as JSON lines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vlaconf.policies.base import Observation, PolicyOutput
+from vlaconf.policies.builtin_vla import BuiltinVLA
+from vlaconf.policies.experts import build_expert
+from vlaconf.policies.vla_checkpoint import load
+from vlaconf.sim.key_points import POINT_NAMES, environment_state
+
+
+class Traced:
+    """The VLA, recording what `infer` saw, did and believed; the expert only names a phase."""
+
+    def __init__(self, vla: BuiltinVLA, expert: Any, world: Any, points: tuple[str, ...]):
+        self.vla, self.expert, self.world, self.points = vla, expert, world, points
+        self.rows: list[dict[str, Any]] = []
+
+    @property
+    def metadata(self) -> Any:
+        return self.vla.metadata
+
+    def __getattr__(self, name: str) -> Any:  # tap widths, features: the VLA's own
+        return getattr(self.vla, name)
+
+    def reset(self, *, instruction: str, seed: int) -> None:
+        self.vla.reset(instruction=instruction, seed=seed)
+        self.expert.reset(instruction=instruction, seed=seed)
+
+    def infer(self, obs: Observation) -> PolicyOutput:
+        out = self.vla.infer(obs)
+        self.rows.append(self._row(obs, out))
+        return out
+
+    def _row(self, obs: Observation, out: PolicyOutput) -> dict[str, Any]:
+        with torch.inference_mode():
+            trunk, _ = self.vla._trunk(obs)  # the pass `infer` made, again: same inputs
+        norm = self.vla.ckpt.norm
+        k = 3 * len(self.points)
+        truth = environment_state(obs.sim_state)[:k].reshape(-1, 3)
+        pred = None
+        if trunk.key_points is not None and norm.env_mean is not None and norm.env_std is not None:
+            raw = trunk.key_points.float().numpy()[0][:k]
+            pred = (raw * norm.env_std[:k] + norm.env_mean[:k]).reshape(-1, 3)
+        try:
+            self.expert.infer(obs)
+            phase = str(getattr(self.expert, "phase", "-"))
+        except Exception as exc:  # an expert that cannot plan from here still names nothing
+            phase = f"({type(exc).__name__})"
+        tcp, _ = self.world.tcp_pose()
+        row: dict[str, Any] = {
+            "step": obs.step, "tcp": np.round(tcp, 3).tolist(),
+            "width": round(float(obs.gripper_width), 4), "command": round(float(obs.gripper_command), 2),
+            "closure": np.round(out.actions[::4, 7], 2).tolist(), "phase": phase}
+        for j, name in enumerate(self.points):
+            row[f"tcp-{name}"] = np.round(tcp - truth[j], 3).tolist()
+            if pred is not None:
+                row[f"err-{name}"] = np.round(pred[j] - truth[j], 3).tolist()
+        return row
+
+
+def run(ckpt_path: Path, task_name: str, seed: int) -> tuple[list[dict[str, Any]], str]:
+    from vlaconf.drivers.description import load_robot
+    from vlaconf.runtime.config import LoopConfig
+    from vlaconf.runtime.episode import EpisodeSpec
+    from vlaconf.runtime.loop import ControlLoop
+    from vlaconf.runtime.sim_stack import build_sim_stack
+    from vlaconf.sim.task_config import load_task
+
+    torch.set_num_threads(1)
+    robot, task = load_robot("fr3"), load_task(task_name)
+    cfg = LoopConfig()
+    stack = build_sim_stack(robot, task, cfg, realtime=False)
+    expert = build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame)
+    traced = Traced(BuiltinVLA(load(ckpt_path), threads=1), expert, stack.world,
+                    POINT_NAMES.get(task.name, ()))
+    loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=traced,
+                       clock=stack.clock, env=stack.env, config=cfg)
+    try:
+        spec = EpisodeSpec(index=0, seed=seed, task=task.name, instruction=task.instruction_for(seed),
+                           start_pose=robot.home, time_limit_s=task.time_limit_s)
+        result = asyncio.run(loop.run_episode(spec))
+        final = f"# success={result.success} reason={result.reason} {stack.world.status()}"
+    finally:
+        loop.close()
+        stack.close()
+    return traced.rows, final
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--task", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--every", type=int, default=1, help="print every N-th inference")
+    p.add_argument("--json", type=Path, default=None, help="also write the rows as JSON lines")
+    args = p.parse_args()
+    if args.every < 1:
+        p.error(f"--every must be at least 1, got {args.every}")
+    rows, final = run(args.checkpoint, args.task, args.seed)
+    for row in rows[:: args.every]:
+        print(" ".join(f"{k}={v}" for k, v in row.items()))
+    print(final)
+    if args.json is not None:
+        args.json.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+if __name__ == "__main__":
+    main()
