@@ -59,11 +59,11 @@ class Traced:
             trunk, _ = self.vla._trunk(obs)  # the pass `infer` made, again: same inputs
         norm = self.vla.ckpt.norm
         k = 3 * len(self.points)
-        truth = environment_state(obs.sim_state)[:k].reshape(-1, 3)
+        truth = environment_state(obs.sim_state)[:k].reshape(-1, 3).astype(np.float64)
         pred = None
         if trunk.key_points is not None and norm.env_mean is not None and norm.env_std is not None:
             raw = trunk.key_points.float().numpy()[0][:k]
-            pred = (raw * norm.env_std[:k] + norm.env_mean[:k]).reshape(-1, 3)
+            pred = (raw * norm.env_std[:k] + norm.env_mean[:k]).reshape(-1, 3).astype(np.float64)
         try:
             self.expert.infer(obs)
             phase = str(getattr(self.expert, "phase", "-"))
