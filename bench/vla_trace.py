@@ -67,7 +67,7 @@ class Traced:
         try:
             self.expert.infer(obs)
             phase = str(getattr(self.expert, "phase", "-"))
-        except Exception as exc:  # an expert that cannot plan from here still names nothing
+        except Exception as exc:  # an expert that cannot plan from here: name the error
             phase = f"({type(exc).__name__})"
         tcp, _ = self.world.tcp_pose()
         row: dict[str, Any] = {

@@ -81,7 +81,7 @@ def test_articulated_share_opens_the_duck_lid_and_keeps_the_layout() -> None:
     np.testing.assert_array_equal(closed.env[:, pot], opened.env[:, pot])
     moved = np.linalg.norm(opened.env[:, knob] - closed.env[:, knob], axis=1)
     assert (moved > 0.005).all()  # the knob swings with the lid
-    assert (opened.env[:, 5] > closed.env[:, 5] - 0.2).all()  # on its arc, not at the origin
+    assert (opened.env[:, 5] > closed.env[:, 5]).all()  # the knob rises as the lid swings up
     assert not np.array_equal(opened.frames, closed.frames)  # and the frame shows it
     np.testing.assert_array_equal(opened.frames, again.frames)  # seeded: it replays
     with pytest.raises(LayoutsError, match="articulated share must be in"):
