@@ -79,6 +79,9 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--keypoint-share", type=float, default=None,
                    help="share of the budget that trains the keypoint path alone before it is "
                         "frozen (TrainConfig.keypoint_share; 0 = end to end)")
+    t.add_argument("--unfreeze-keypoints", action="store_true",
+                   help="with --resume of a two-stage run: train its frozen keypoint path "
+                        "again, end to end (TrainConfig.unfreeze_keypoints)")
     t.add_argument("--correction-share", type=float, default=None,
                    help="share of a task's draws from its --corrections steps (default: in "
                         "proportion to their count)")
@@ -200,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
             cfg = replace(cfg, correction_share=args.correction_share)
         if args.keypoint_share is not None:
             cfg = replace(cfg, keypoint_share=args.keypoint_share)
+        if args.unfreeze_keypoints:
+            cfg = replace(cfg, unfreeze_keypoints=True)
         command = shlex.join(["vlaconf-policy", *(sys.argv[1:] if argv is None else argv)])
         res = train(list(args.demos), args.out, cfg, resume=args.resume, command=command,
                     corrections=list(args.corrections))

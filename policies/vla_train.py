@@ -107,6 +107,11 @@ class TrainConfig:
     # keypoint stem's backward and the layouts were 40 % of a step: frozen, a step costs
     # 0.60x, 0.36x with 16 px patches (docs/benchmarks.md, "Two-stage training").
     keypoint_share: float = 0.0
+    # On resume of a run whose keypoint path is frozen: train it again, end to end with the
+    # trunk and head (flow loss + key-point loss of demo frames and layouts). The frozen path
+    # of a short stage one placed the duck 5 cm off once the lid stood open, and a path
+    # trained longer on the key-point loss alone gave worse control (docs/policy_runs.md).
+    unfreeze_keypoints: bool = False
     # Share of each task's draws taken from its DAgger correction steps (0 = as any other
     # step). Two rounds of 30 assisted cup rollouts were 3 % of the cup's steps: drawn in
     # proportion, a 15-minute resume showed each correction a few times (docs/policy_runs.md).
@@ -124,6 +129,9 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.correction_share must be in [0, 1), got {self.correction_share}")
         if not 0.0 <= self.keypoint_share < 1.0:
             raise ValueError(f"TrainConfig.keypoint_share must be in [0, 1), got {self.keypoint_share}")
+        if self.unfreeze_keypoints and self.keypoint_share > 0.0:
+            raise ValueError("TrainConfig.unfreeze_keypoints ends the two-stage schedule: it "
+                             f"takes no keypoint_share (got {self.keypoint_share})")
         if self.attention not in ATTENTION:
             raise ValueError(f"TrainConfig.attention must be one of {ATTENTION}, "
                              f"got {self.attention!r}")
@@ -216,8 +224,16 @@ class KeypointStage:
 
 
 def _keypoint_stage(cfg: TrainConfig, model: VLAModel, demos: DemoSet,
-                    provenance: dict[str, Any]) -> KeypointStage:
+                    provenance: dict[str, Any], step0: int) -> KeypointStage:
     frozen_at = provenance.get("keypoints_frozen_at")
+    if cfg.unfreeze_keypoints:
+        if frozen_at is None:
+            raise ValueError("--unfreeze-keypoints (TrainConfig.unfreeze_keypoints) needs "
+                             "--resume of a checkpoint whose keypoint path is frozen")
+        # From here on the run is end to end; later resumes keep it so.
+        provenance["keypoints_frozen_at_before"] = provenance.pop("keypoints_frozen_at")
+        provenance["keypoints_unfrozen_at"] = step0
+        frozen_at = None
     stage = KeypointStage(cfg.keypoint_share, None if frozen_at is None else int(frozen_at))
     if stage.share > 0.0 or stage.frozen_at is not None:
         try:
@@ -318,7 +334,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
     rng = np.random.default_rng(cfg.seed + step0)
     layouts = _layout_batcher(cfg, model.cfg, norm, demos.tasks)
     sampler = StepSampler(demos, balanced=cfg.task_balance, correction_share=cfg.correction_share)
-    stage = _keypoint_stage(cfg, model, demos, provenance)
+    stage = _keypoint_stage(cfg, model, demos, provenance, step0)
     gen = torch.Generator().manual_seed(cfg.seed + step0)
     history = [*provenance.get("history", []), {"command": command, "from_step": step0}]
     provenance.update({"command": command, "history": history, "seed": cfg.seed,
@@ -333,6 +349,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "layout_batch": cfg.layout_batch, "layout_weight": cfg.layout_weight,
                        "ema": cfg.ema, "weights": "ema" if average is not None else "raw",
                        "keypoint_share": cfg.keypoint_share,
+                       "unfreeze_keypoints": cfg.unfreeze_keypoints,
                        "correction_share": cfg.correction_share,
                        "steps_per_task": {t: len(g) for t, g in
                                           zip(sampler.tasks, sampler.groups, strict=True)}})

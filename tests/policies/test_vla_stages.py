@@ -102,3 +102,32 @@ def test_cli_patch_and_share() -> None:
     cfg = _model_config(args)
     assert args.keypoint_share == 0.25
     assert (cfg.patch, cfg.stem_channels, cfg.n_visual) == (16, (32, 64, 128), 16)
+
+
+def test_unfreeze_trains_a_frozen_path_again_end_to_end(tmp_path: Path, env_demos: Path) -> None:
+    out = tmp_path / "u.safetensors"
+    train([env_demos], out, _cfg(4, 0.5))
+    c = ck.load(out)
+    assert c.train["keypoints_frozen_at"] == 2
+    kp0, rest0 = _split(c.model)
+    train([env_demos], out, replace(_cfg(2, 0.0), unfreeze_keypoints=True), resume=True)
+    c = ck.load(out)
+    kp1, rest1 = _split(c.model)
+    assert _changed(kp0, kp1) == set(kp0) and "head.0.weight" in _changed(rest0, rest1)
+    assert "keypoints_frozen_at" not in c.train
+    assert (c.train["keypoints_frozen_at_before"], c.train["keypoints_unfrozen_at"]) == (2, 4)
+    # A later plain resume stays end to end.
+    train([env_demos], out, _cfg(1, 0.0), resume=True)
+    kp2, _ = _split(ck.load(out).model)
+    assert _changed(kp1, kp2) == set(kp1)
+
+
+def test_unfreeze_needs_a_frozen_path(tmp_path: Path, env_demos: Path) -> None:
+    out = tmp_path / "e.safetensors"
+    train([env_demos], out, _cfg(1, 0.0))
+    with pytest.raises(ValueError, match="--unfreeze-keypoints .* needs --resume of a checkpoint"):
+        train([env_demos], out, replace(_cfg(1, 0.0), unfreeze_keypoints=True), resume=True)
+    with pytest.raises(ValueError, match="unfreeze_keypoints ends the two-stage schedule"):
+        replace(_cfg(1, 0.5), unfreeze_keypoints=True)
+    args = _parser().parse_args(["train", "--demos", "d", "--out", "o", "--unfreeze-keypoints"])
+    assert args.unfreeze_keypoints
