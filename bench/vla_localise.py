@@ -10,15 +10,25 @@ the chunks must reach, without running an episode. Prints, per task and key poin
 `--every`-th frame of the demos, and `localise_<task>_cm=` the median over the task's points;
 for the duck also by the task's stage, `localise_duck_into_cooker_duck_<stage>_cm=` with its
 90th percentile (stages `lid_closed`, `lid_open`, `lifted`).
+
+`--hand-probe` also asks whether the keypoint coordinates (the 2K spatial-softmax means the
+head reads) carry the hand: a ridge regression from them to the TCP position [m], fitted on
+half the demo episodes and scored on the other half and back (two folds by episode), prints
+`localise_hand_probe_<task>_cm=<median |error|>` with `spread_cm=`, the error of predicting
+the fitting half's mean. Nothing in the key-point loss names the hand, so a path trained on
+it alone may drop it; the flow loss, through an end-to-end path, may keep it.
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+from sklearn.linear_model import Ridge
+from sklearn.model_selection import GroupKFold
 
 from vlaconf.policies.vla_checkpoint import load
 from vlaconf.policies.vla_data import load_demos
@@ -28,9 +38,22 @@ from vlaconf.sim.key_points import POINT_NAMES
 
 
 @torch.inference_mode()
+@dataclass(frozen=True)
+class Frames:
+    """Per sampled frame: predicted and recorded key points (M, P, 3) [m], task (M,), the
+    keypoint coordinates (M, 2K) in [-1, 1], the TCP position (M, 3) [m] and episode (M,)."""
+
+    pred: np.ndarray
+    truth: np.ndarray
+    tasks: np.ndarray
+    xy: np.ndarray
+    tcp: np.ndarray
+    episode: np.ndarray
+
+
 def predicted_points(ckpt_path: Path, demo_dirs: list[Path], every: int,
-                     batch: int = 128) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(M, P, 3) predicted and (M, P, 3) recorded key points [m], (M,) task per frame."""
+                     batch: int = 128) -> Frames:
+    """Run the trunk over every `every`-th frame of the demos (see `Frames`)."""
     ck = load(ckpt_path)
     model, cfg = ck.model.eval(), ck.model.cfg
     if not cfg.aux_points:
@@ -44,16 +67,40 @@ def predicted_points(ckpt_path: Path, demo_dirs: list[Path], every: int,
                       shift=0, space=space, aux_points=cfg.aux_points)
     idx = np.arange(0, len(demos), every)
     k = 3 * cfg.aux_points
-    preds = []
-    for lo in range(0, len(idx), batch):
-        b = batcher.batch(idx[lo: lo + batch], None)
-        out = model.trunk(b["image"], b["words"], b["word_mask"], b["state"])
-        assert out.key_points is not None
-        preds.append(out.key_points.float().numpy() * ck.norm.env_std[:k] + ck.norm.env_mean[:k])
+    preds, xys, states = [], [], []
+    with torch.inference_mode():
+        for lo in range(0, len(idx), batch):
+            b = batcher.batch(idx[lo: lo + batch], None)
+            out = model.trunk(b["image"], b["words"], b["word_mask"], b["state"])
+            assert out.key_points is not None and out.keypoint_xy is not None
+            preds.append(out.key_points.float().numpy() * ck.norm.env_std[:k] + ck.norm.env_mean[:k])
+            xys.append(out.keypoint_xy.float().numpy())
+            states.append(b["state"].float().numpy() * ck.norm.state_std + ck.norm.state_mean)
     assert demos.env is not None
-    truth = demos.env[idx, :k].reshape(len(idx), -1, 3)
-    tasks = demos.step_tasks()[idx]
-    return np.concatenate(preds).reshape(len(idx), -1, 3), truth, tasks
+    state = np.concatenate(states)
+    if state.shape[1] < 11:
+        raise SystemExit(f"{ckpt_path}: a {cfg.action_space} model has no TCP in its proprio")
+    return Frames(pred=np.concatenate(preds).reshape(len(idx), -1, 3),
+                  truth=demos.env[idx, :k].reshape(len(idx), -1, 3),
+                  tasks=demos.step_tasks()[idx], xy=np.concatenate(xys),
+                  tcp=state[:, 8:11].astype(np.float64), episode=demos.episode_end[idx])
+
+
+def hand_probe(frames: Frames, alpha: float = 1e-3) -> dict[str, tuple[float, float]]:
+    """Per task: (median |error| [cm] of a ridge probe keypoint_xy -> TCP, two folds by
+    episode; the same of predicting the fitting fold's mean)."""
+    out = {}
+    for task in sorted(set(frames.tasks)):
+        rows = frames.tasks == task
+        x, y, ep = frames.xy[rows], frames.tcp[rows], frames.episode[rows]
+        err, spread = [], []
+        for train, test in GroupKFold(n_splits=2).split(x, y, ep):
+            fit = Ridge(alpha=alpha).fit(x[train], y[train])
+            err.append(np.linalg.norm(fit.predict(x[test]) - y[test], axis=1))
+            spread.append(np.linalg.norm(y[test] - y[train].mean(0), axis=1))
+        out[task] = (float(np.median(np.concatenate(err))) * 100,
+                     float(np.median(np.concatenate(spread))) * 100)
+    return out
 
 
 def main() -> None:
@@ -61,11 +108,14 @@ def main() -> None:
     p.add_argument("--checkpoint", type=Path, required=True)
     p.add_argument("--demos", type=Path, nargs="+", required=True, help="held-out demo datasets")
     p.add_argument("--every", type=int, default=4, help="use every N-th frame")
+    p.add_argument("--hand-probe", action="store_true",
+                   help="also fit a linear probe from the keypoint coordinates to the TCP")
     args = p.parse_args()
     if args.every < 1:
         p.error(f"--every must be at least 1, got {args.every}")
     torch.set_num_threads(1)
-    pred, truth, tasks = predicted_points(args.checkpoint, args.demos, args.every)
+    frames = predicted_points(args.checkpoint, args.demos, args.every)
+    pred, truth, tasks = frames.pred, frames.truth, frames.tasks
     print(f"# {args.checkpoint}: {len(tasks)} frames of {', '.join(map(str, args.demos))}")
     for task in sorted(set(tasks)):
         rows = tasks == task
@@ -80,6 +130,9 @@ def main() -> None:
             print(f"localise_{task}_cm={float(np.median(medians)):.2f}")
         if task == "duck_into_cooker":
             by_stage(pred[rows], truth[rows])
+    if args.hand_probe:
+        for task, (err, spread) in hand_probe(frames).items():
+            print(f"localise_hand_probe_{task}_cm={err:.2f} spread_cm={spread:.2f}")
 
 
 def by_stage(pred: np.ndarray, truth: np.ndarray) -> None:
