@@ -78,6 +78,7 @@ class RunOptions:
     flow_steps: int = 10
     noise_scale: float = 0.0  # the flow's starting noise; 0 = from the origin, 1 = as trained
     execute_steps: int | None = None  # chunk rows per inference; None = the loop config's
+    gripper_levels: tuple[float, ...] | None = None  # nearest closure sent; None = > 0.5
 
 
 def describe(status: object, reason: str) -> str:
@@ -116,7 +117,7 @@ def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], opts
         cfg = cfg.model_copy(update={"execute_steps": opts.execute_steps})
     stack = build_sim_stack(robot, task, cfg, realtime=False)
     policy = BuiltinVLA(ckpt, flow_steps=opts.flow_steps, threads=1,
-                        noise_scale=opts.noise_scale)
+                        noise_scale=opts.noise_scale, gripper_levels=opts.gripper_levels)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
                        policy=policy, clock=stack.clock, env=stack.env, config=cfg)
     failed: list[Failure] = []
@@ -168,9 +169,16 @@ def main() -> None:
                    help="the flow's starting noise (default 0, from the origin; 1 = as trained)")
     p.add_argument("--execute-steps", type=int, default=None,
                    help="chunk rows executed per inference (default: the loop config's)")
+    p.add_argument("--gripper-levels", type=float, nargs="+", default=None,
+                   help="send the sampled closure as the nearest of these (e.g. 0 0.2 1: the "
+                        "towel expert's approach); default: closed above 0.5, else open")
     args = p.parse_args()
     opts = RunOptions(flow_steps=args.flow_steps, noise_scale=args.noise_scale,
-                      execute_steps=args.execute_steps)
+                      execute_steps=args.execute_steps,
+                      gripper_levels=None if args.gripper_levels is None
+                      else tuple(args.gripper_levels))
+    if opts.gripper_levels is not None:  # the policy's own check, before any episode starts
+        BuiltinVLA(random_checkpoint(), gripper_levels=opts.gripper_levels)
     torch.set_num_threads(1)
     ckpt = load(args.checkpoint) if args.checkpoint else random_checkpoint()
     p50, p99 = bench_infer(ckpt, args.flow_steps, args.iters)

@@ -12,10 +12,12 @@ training frames went through (minus the video codec).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from vlaconf.confidence.tap import FeatureTap
@@ -32,13 +34,16 @@ class BuiltinVLA:
     """checkpoint: path or loaded checkpoint; flow_steps: Euler steps per chunk;
     threads: torch intra-op threads to set (None = leave torch's setting);
     gripper_threshold: closure above it is sent as 1 (closed), else 0 (None = as sampled);
+    gripper_levels: the closures the demos command, e.g. (0, 0.2, 1) where the towel's
+    expert approaches with its fingers at 60 mm; the sampled closure is sent as the nearest
+    (None: the threshold rule, which sends the towel's 0.2 as 0, fingers fully open);
     noise_scale: the flow's starting noise (1 = as trained; 0 = from the origin, the same
     chunk for the same observation). 0 by default: on the cup it gave 4/20 against 0/20 at 1
     (DAgger round 2) and 6/20 against 2/20 at 0.5 (round 4), docs/policy_runs.md."""
 
     def __init__(self, checkpoint: str | Path | VLACheckpoint, *, flow_steps: int = 10,
                  threads: int | None = None, gripper_threshold: float | None = 0.5,
-                 noise_scale: float = 0.0):
+                 noise_scale: float = 0.0, gripper_levels: Sequence[float] | None = None):
         if gripper_threshold is not None and not 0.0 < gripper_threshold < 1.0:
             raise ValueError(f"gripper_threshold must be in (0, 1) or None, got {gripper_threshold}")
         if not 0.0 <= noise_scale <= 1.0:
@@ -54,6 +59,7 @@ class BuiltinVLA:
         # where the flow is unsure of the timing half-closes the hand over the cup, and the
         # next chunk then reads the narrower fingers as a grasp (measured, docs/policy.md).
         self.gripper_threshold = gripper_threshold
+        self.gripper_levels = None if gripper_levels is None else _levels(gripper_levels)
         if threads is not None:
             torch.set_num_threads(threads)
         self.camera = self.ckpt.camera.removeprefix("observation.images.")
@@ -123,6 +129,16 @@ class BuiltinVLA:
             actions = norm.absolute(normed, obs.state)
         else:
             actions = norm.clip(self._kin.to_joints(base, norm.denorm_actions(normed)))
-        if self.gripper_threshold is not None:
+        if self.gripper_levels is not None:
+            near = np.abs(actions[:, 7, None] - self.gripper_levels[None, :]).argmin(axis=1)
+            actions[:, 7] = self.gripper_levels[near]
+        elif self.gripper_threshold is not None:
             actions[:, 7] = (actions[:, 7] > self.gripper_threshold).astype(np.float64)
         return PolicyOutput(actions=actions, features=self._tap(out))
+
+
+def _levels(levels: Sequence[float]) -> npt.NDArray[np.float64]:
+    out = np.unique(np.asarray(levels, np.float64))
+    if len(out) < 2 or out[0] < 0.0 or out[-1] > 1.0:
+        raise ValueError(f"gripper_levels must be two or more closures in [0, 1], got {list(levels)}")
+    return out

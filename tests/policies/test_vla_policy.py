@@ -176,3 +176,25 @@ def test_zero_noise_gives_one_chunk_per_observation() -> None:
     assert not np.allclose(noisy.infer(observation()).actions, plain.infer(observation()).actions)
     with pytest.raises(ValueError, match="noise_scale"):
         BuiltinVLA(ck, noise_scale=1.5)
+
+
+def test_gripper_levels_send_the_nearest_closure() -> None:
+    ck = tiny_checkpoint()
+    sampled = BuiltinVLA(ck, flow_steps=4, gripper_threshold=None)
+    levels = BuiltinVLA(ck, flow_steps=4, gripper_levels=(1.0, 0.0, 0.2))
+    for p in (sampled, levels):
+        p.reset(instruction=INSTRUCTION, seed=3)
+    raw = sampled.infer(observation()).actions
+    out = levels.infer(observation()).actions
+    want = np.array([min((0.0, 0.2, 1.0), key=lambda v: abs(v - c)) for c in raw[:, 7]])
+    np.testing.assert_array_equal(out[:, 7], want)
+    np.testing.assert_array_equal(out[:, :7], raw[:, :7])
+    assert (want == 0.2).any()  # the untrained sample reaches the middle level
+    # (0, 1) is the threshold rule at 0.5.
+    binary = BuiltinVLA(ck, flow_steps=4, gripper_levels=(0.0, 1.0))
+    binary.reset(instruction=INSTRUCTION, seed=3)
+    np.testing.assert_array_equal(binary.infer(observation()).actions[:, 7],
+                                  (raw[:, 7] > 0.5).astype(float))
+    for bad in ((0.5,), (0.0, 1.2), (-0.1, 1.0)):
+        with pytest.raises(ValueError, match="gripper_levels must be two or more closures"):
+            BuiltinVLA(ck, gripper_levels=bad)
