@@ -33,10 +33,12 @@ from .vla_model import TrunkOutput
 class BuiltinVLA:
     """checkpoint: path or loaded checkpoint; flow_steps: Euler steps per chunk;
     threads: torch intra-op threads to set (None = leave torch's setting);
-    gripper_threshold: closure above it is sent as 1 (closed), else 0 (None = as sampled);
     gripper_levels: the closures the demos command, e.g. (0, 0.2, 1) where the towel's
-    expert approaches with its fingers at 60 mm; the sampled closure is sent as the nearest
-    (None: the threshold rule, which sends the towel's 0.2 as 0, fingers fully open);
+    expert approaches with its fingers at 60 mm; the sampled closure is sent as the nearest.
+    None: the levels the checkpoint's training recorded (`train.gripper_levels`), and for a
+    checkpoint without them the threshold rule;
+    gripper_threshold: that rule, closure above it sent as 1 (closed), else 0, which sends
+    the towel's 0.2 as fully open (None = as sampled, recorded levels or not);
     noise_scale: the flow's starting noise (1 = as trained; 0 = from the origin, the same
     chunk for the same observation). 0 by default: on the cup it gave 4/20 against 0/20 at 1
     (DAgger round 2) and 6/20 against 2/20 at 0.5 (round 4), docs/policy_runs.md."""
@@ -55,10 +57,14 @@ class BuiltinVLA:
         self.model = self.ckpt.model.eval()
         self.cfg = self.model.cfg
         self.flow_steps = flow_steps
-        # The demos command the hand open (0) or closed (1), never between; a sampled 0.35
-        # where the flow is unsure of the timing half-closes the hand over the cup, and the
-        # next chunk then reads the narrower fingers as a grasp (measured, docs/policy.md).
+        # The demos command a few closures, never a blend: a sampled 0.35 where the flow is
+        # unsure of the timing half-closed the hand over the cup, and the next chunk read the
+        # narrower fingers as a grasp (measured, docs/policy.md). The cup's and the duck's
+        # experts command 0 or 1; the towel's also 0.2, which the threshold sends as 0.
         self.gripper_threshold = gripper_threshold
+        recorded = self.ckpt.train.get("gripper_levels")
+        if gripper_levels is None and gripper_threshold is not None and recorded and len(recorded) > 1:
+            gripper_levels = recorded
         self.gripper_levels = None if gripper_levels is None else _levels(gripper_levels)
         if threads is not None:
             torch.set_num_threads(threads)

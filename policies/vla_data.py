@@ -88,6 +88,16 @@ class DemoSet:
     def __len__(self) -> int:
         return len(self.state)
 
+    def closure_levels(self, min_share: float = 0.005) -> list[float]:
+        """The gripper closures the demos command, each on at least `min_share` of the rows
+        (rounded to 1e-3): (0, 1) for the cup's and the duck's experts, (0, 0.2, 1) with the
+        towel's, whose hand approaches at 0.2 (fingers 60 mm apart)."""
+        col = self.action[:, 7]
+        values, counts = np.unique(np.round(col[np.isfinite(col)].astype(np.float64), 3),
+                                   return_counts=True)
+        return [float(v) for v, c in zip(values, counts, strict=True)
+                if c >= min_share * max(1, int(counts.sum()))]
+
     def step_tasks(self) -> npt.NDArray[np.str_]:
         """(N,) the task name of each step (episodes are contiguous, in `tasks` order)."""
         ends = np.unique(self.episode_end)  # one exclusive end per episode, in order

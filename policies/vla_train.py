@@ -351,6 +351,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "keypoint_share": cfg.keypoint_share,
                        "unfreeze_keypoints": cfg.unfreeze_keypoints,
                        "correction_share": cfg.correction_share,
+                       "gripper_levels": demos.closure_levels(),
                        "steps_per_task": {t: len(g) for t, g in
                                           zip(sampler.tasks, sampler.groups, strict=True)}})
 

@@ -198,3 +198,20 @@ def test_gripper_levels_send_the_nearest_closure() -> None:
     for bad in ((0.5,), (0.0, 1.2), (-0.1, 1.0)):
         with pytest.raises(ValueError, match="gripper_levels must be two or more closures"):
             BuiltinVLA(ck, gripper_levels=bad)
+
+
+def test_recorded_gripper_levels_are_the_default() -> None:
+    ck = tiny_checkpoint()
+    ck.train["gripper_levels"] = [0.0, 0.2, 1.0]
+    raw = BuiltinVLA(ck, flow_steps=4, gripper_threshold=None)  # as sampled, levels or not
+    rec = BuiltinVLA(ck, flow_steps=4)
+    assert raw.gripper_levels is None and list(rec.gripper_levels) == [0.0, 0.2, 1.0]
+    ck.train["gripper_levels"] = [1.0]  # a demo set that never opened: the threshold rule
+    assert BuiltinVLA(ck).gripper_levels is None
+
+
+def test_demos_record_the_closures_they_command() -> None:
+    demos = synthetic_demos()
+    demos.action[:, 7] = np.where(np.arange(len(demos)) % 3 == 0, 0.2, 1.0)
+    demos.action[0, 7] = 0.55  # one row in many: not a level
+    assert demos.closure_levels(min_share=0.05) == [0.2, 1.0]

@@ -109,6 +109,8 @@ def test_unfreeze_trains_a_frozen_path_again_end_to_end(tmp_path: Path, env_demo
     train([env_demos], out, _cfg(4, 0.5))
     c = ck.load(out)
     assert c.train["keypoints_frozen_at"] == 2
+    levels = c.train["gripper_levels"]  # the closures the demos command, for BuiltinVLA
+    assert levels == sorted(levels) and len(levels) >= 2 and 0.0 <= levels[0] <= levels[-1] <= 1.0
     kp0, rest0 = _split(c.model)
     train([env_demos], out, replace(_cfg(2, 0.0), unfreeze_keypoints=True), resume=True)
     c = ck.load(out)
