@@ -64,8 +64,12 @@ class BuiltinVLA:
         self.gripper_threshold = gripper_threshold
         recorded = self.ckpt.train.get("gripper_levels")
         if gripper_levels is None and gripper_threshold is not None and recorded and len(recorded) > 1:
-            gripper_levels = recorded
-        self.gripper_levels = None if gripper_levels is None else _levels(gripper_levels)
+            try:
+                self.gripper_levels: npt.NDArray[np.float64] | None = _levels(recorded)
+            except ValueError as exc:
+                raise ValueError(f"checkpoint field 'train.gripper_levels': {exc}") from None
+        else:
+            self.gripper_levels = None if gripper_levels is None else _levels(gripper_levels)
         if threads is not None:
             torch.set_num_threads(threads)
         self.camera = self.ckpt.camera.removeprefix("observation.images.")

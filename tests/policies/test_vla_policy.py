@@ -208,6 +208,9 @@ def test_recorded_gripper_levels_are_the_default() -> None:
     assert raw.gripper_levels is None and list(rec.gripper_levels) == [0.0, 0.2, 1.0]
     ck.train["gripper_levels"] = [1.0]  # a demo set that never opened: the threshold rule
     assert BuiltinVLA(ck).gripper_levels is None
+    ck.train["gripper_levels"] = [0.0, 1.5]
+    with pytest.raises(ValueError, match="field 'train.gripper_levels': gripper_levels must be"):
+        BuiltinVLA(ck)
 
 
 def test_demos_record_the_closures_they_command() -> None:
