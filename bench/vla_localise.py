@@ -15,8 +15,8 @@ for the duck also by the task's stage, `localise_duck_into_cooker_duck_<stage>_c
 head reads) carry the hand: a ridge regression from them to the TCP position [m], fitted on
 half the demo episodes and scored on the other half and back (two folds by episode), prints
 `localise_hand_probe_<task>_cm=<median |error|>` with `spread_cm=`, the error of predicting
-the fitting half's mean. Nothing in the key-point loss names the hand, so a path trained on
-it alone may drop it; the flow loss, through an end-to-end path, may keep it.
+the fitting half's mean. Nothing in the key-point loss names the hand, so whether a path
+carries it is a question of how it was trained (docs/policy_runs.md, "Unfreezing the path").
 """
 
 from __future__ import annotations
@@ -37,7 +37,6 @@ from vlaconf.policies.vla_train import chunk_kinematics
 from vlaconf.sim.key_points import POINT_NAMES
 
 
-@torch.inference_mode()
 @dataclass(frozen=True)
 class Frames:
     """Per sampled frame: predicted and recorded key points (M, P, 3) [m], task (M,), the
