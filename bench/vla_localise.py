@@ -17,6 +17,12 @@ half the demo episodes and scored on the other half and back (two folds by episo
 `localise_hand_probe_<task>_cm=<median |error|>` with `spread_cm=`, the error of predicting
 the fitting half's mean. Nothing in the key-point loss names the hand, so whether a path
 carries it is a question of how it was trained (docs/policy_runs.md, "Unfreezing the path").
+
+`--camera-axes` splits each key point's error along the scene camera's axes (the task's
+standard-suite camera, `configs/tasks/<task>.yaml`): `localise_axes_<task>_<point>
+depth_cm= right_cm= up_cm=`, the median |component| [cm] along the optical axis and the
+image's horizontal and vertical, so a monocular depth error shows as depth above the two
+others.
 """
 
 from __future__ import annotations
@@ -30,11 +36,13 @@ import torch
 from sklearn.linear_model import Ridge
 from sklearn.model_selection import GroupKFold
 
+from vlaconf.configs.loader import builtin_path
 from vlaconf.policies.vla_checkpoint import load
 from vlaconf.policies.vla_data import load_demos
 from vlaconf.policies.vla_targets import Batcher, ChunkSpace
 from vlaconf.policies.vla_train import chunk_kinematics
 from vlaconf.sim.key_points import POINT_NAMES
+from vlaconf.sim.tasks import load_task_config
 
 
 @dataclass(frozen=True)
@@ -109,6 +117,8 @@ def main() -> None:
     p.add_argument("--every", type=int, default=4, help="use every N-th frame")
     p.add_argument("--hand-probe", action="store_true",
                    help="also fit a linear probe from the keypoint coordinates to the TCP")
+    p.add_argument("--camera-axes", action="store_true",
+                   help="also split each error along the scene camera's depth, right and up")
     args = p.parse_args()
     if args.every < 1:
         p.error(f"--every must be at least 1, got {args.every}")
@@ -129,9 +139,34 @@ def main() -> None:
             print(f"localise_{task}_cm={float(np.median(medians)):.2f}")
         if task == "duck_into_cooker":
             by_stage(pred[rows], truth[rows])
+        if args.camera_axes:
+            by_camera_axis(task, pred[rows], truth[rows])
     if args.hand_probe:
         for task, (err, spread) in hand_probe(frames).items():
             print(f"localise_hand_probe_{task}_cm={err:.2f} spread_cm={spread:.2f}")
+
+
+def camera_basis(task: str) -> np.ndarray:
+    """Rows: the scene camera's optical axis, image right and image up (unit, world frame),
+    from the task's standard-suite camera pose (image up towards +z, as `sim/scene.py`)."""
+    cam = load_task_config(builtin_path("tasks", task)).cameras.scene
+    forward = np.subtract(cam.lookat, cam.pos, dtype=np.float64)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    return np.stack([forward, right, np.cross(right, forward)])
+
+
+def by_camera_axis(task: str, pred: np.ndarray, truth: np.ndarray) -> None:
+    """Per key point: median |error| [cm] along the camera's depth, right and up axes."""
+    basis = camera_basis(task)
+    for j, name in enumerate(POINT_NAMES.get(task, ())):
+        err = (pred[:, j] - truth[:, j]) @ basis.T * 100
+        err = np.abs(err[np.isfinite(err).all(axis=1)])
+        if len(err):
+            depth, right, up = np.median(err, axis=0)
+            print(f"localise_axes_{task}_{name} depth_cm={depth:.2f} right_cm={right:.2f} "
+                  f"up_cm={up:.2f}")
 
 
 def by_stage(pred: np.ndarray, truth: np.ndarray) -> None:
