@@ -42,6 +42,7 @@ from vlaconf.policies.vla_data import load_demos
 from vlaconf.policies.vla_targets import Batcher, ChunkSpace
 from vlaconf.policies.vla_train import chunk_kinematics
 from vlaconf.sim.key_points import POINT_NAMES
+from vlaconf.sim.scene import look_at_xyaxes
 from vlaconf.sim.tasks import load_task_config
 
 
@@ -148,13 +149,11 @@ def main() -> None:
 
 def camera_basis(task: str) -> np.ndarray:
     """Rows: the scene camera's optical axis, image right and image up (unit, world frame),
-    from the task's standard-suite camera pose (image up towards +z, as `sim/scene.py`)."""
+    from the task's standard-suite camera pose, as the renderer places it (`look_at_xyaxes`)."""
     cam = load_task_config(builtin_path("tasks", task)).cameras.scene
-    forward = np.subtract(cam.lookat, cam.pos, dtype=np.float64)
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    return np.stack([forward, right, np.cross(right, forward)])
+    xyaxes = np.asarray(look_at_xyaxes(cam.pos, cam.lookat))
+    right, up = xyaxes[:3], xyaxes[3:]
+    return np.stack([np.cross(up, right), right, up])
 
 
 def by_camera_axis(task: str, pred: np.ndarray, truth: np.ndarray) -> None:
