@@ -5,6 +5,8 @@
         [--layouts FILE ...] [--layout-batch B] [--ema DECAY]
     python -m vlaconf.policies.vla_cli raw CKPT --out OUT
         (the optimised weights of CKPT's run, from its train state, not the average)
+    python -m vlaconf.policies.vla_cli add-context CKPT --out OUT
+        (a copy whose head also takes the predicted key points, zero-initialised: vla_widen.py)
     python -m vlaconf.policies.vla_cli layouts --tasks T [T ...] --count N --out FILE [--seed S]
         [--size PX] [--articulated-share P]    (rendered scene layouts for the key-point
         loss, vla_layouts.py)
@@ -92,6 +94,11 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("raw", help="write the optimised weights of a run, not its average")
     r.add_argument("checkpoint", type=Path, help="a checkpoint with its .train.safetensors")
     r.add_argument("--out", type=Path, required=True, help="output checkpoint")
+    w = sub.add_parser("add-context", help="a copy whose head also takes the predicted key "
+                       "points and raw proprio (aux_in_context), zero-initialised: the same "
+                       "function until --resume trains it (vla_widen.py)")
+    w.add_argument("checkpoint", type=Path, help="a checkpoint with aux_points > 0")
+    w.add_argument("--out", type=Path, required=True, help="output checkpoint")
     lay = sub.add_parser("layouts", help="render scene layouts and their key points")
     lay.add_argument("--tasks", nargs="+", required=True, help="task names")
     lay.add_argument("--count", type=int, required=True, help="layouts per task")
@@ -182,6 +189,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "raw":
             c = raw_checkpoint(args.checkpoint, args.out)
             print(f"weights=raw train_steps={c.train.get('train_steps')} out={args.out}")
+            return 0
+        if args.cmd == "add-context":
+            from .vla_widen import add_context
+
+            c = add_context(args.checkpoint, args.out)
+            print(f"aux_in_context=true columns={c.train['aux_in_context_from']['columns']} "
+                  f"out={args.out}")
             return 0
         if args.threads is not None:
             torch.set_num_threads(args.threads)
