@@ -14,6 +14,7 @@ import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Protocol
 
+import numpy as np
 from rich.console import Console
 
 from vlaconf.configs.loader import ConfigError
@@ -125,7 +126,7 @@ def _assist(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDes
     if args.expert_trigger is not None:
         from vlaconf.runtime.dagger import ExpertAgreement
 
-        source = ExpertAgreement(args.expert_trigger)
+        source = ExpertAgreement(args.expert_trigger, threshold_m=args.expert_trigger_m)
     elif args.estimator is not None:
         from vlaconf.runtime.features import load_estimator, tap_dims
         from vlaconf.runtime.sources import EstimatorConfidence
@@ -214,9 +215,12 @@ def _judged(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDes
     if not isinstance(stack, SimStack):
         raise ConfigError("--expert-trigger", args.expert_trigger,
                           "the expert judge reads simulator state: needs --robot sim")
-    from vlaconf.runtime.dagger import JudgedPolicy
+    from vlaconf.runtime.dagger import JudgedPolicy, tcp_position
 
-    return JudgedPolicy(policy, build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame))
+    model = robot.build_pinocchio()
+    fk = (None if args.expert_trigger_m is None
+          else tcp_position(model, robot.tcp_frame, np.asarray(robot.home, np.float64)))
+    return JudgedPolicy(policy, build_expert(stack.world, model, robot.tcp_frame), fk=fk)
 
 
 async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]:

@@ -91,6 +91,10 @@ def parser() -> argparse.ArgumentParser:
                         "the scripted expert's by more than RAD on a joint (or disagrees on the "
                         "gripper); privileged, for DAgger rollouts (docs/policy.md), recorded as "
                         "source 'expert-agreement', never as an estimate")
+    p.add_argument("--expert-trigger-m", type=float, default=None, metavar="M",
+                   help="with --expert-trigger: also hand over when the two chunks' TCPs part by "
+                        "more than M metres on a row (a grasp misses by 1-2 cm, which the joint "
+                        "threshold does not see)")
     p.add_argument("--collect", action="store_true",
                    help="calibration rollouts: unassisted episodes, each labelled by the operator "
                         "by key at its end (y/n/u, a pedal mapped to keys works); the next one "
@@ -127,6 +131,11 @@ def check(args: argparse.Namespace) -> str | None:
         (args.collect and (args.assist or args.record is None),
          "--collect runs unassisted episodes for calibration: it needs --record DIR and no --assist"),
         (args.expert_trigger is not None and not args.assist, "--expert-trigger needs --assist"),
+        (args.expert_trigger_m is not None and args.expert_trigger is None,
+         "--expert-trigger-m needs --expert-trigger"),
+        (args.expert_trigger_m is not None and not (np.isfinite(args.expert_trigger_m)
+                                                    and args.expert_trigger_m > 0),
+         f"--expert-trigger-m must be > 0 metres, got {args.expert_trigger_m}"),
         (args.assist and args.leader == "gello" and (args.leader_port is None
                                                      or args.gello_calibration is None),
          "--leader gello needs --leader-port and --gello-calibration"),

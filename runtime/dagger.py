@@ -13,9 +13,12 @@ from states the policy itself reached: HG-DAgger's corrective data, which
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from vlaconf.policies.base import Observation, Policy, PolicyMetadata, PolicyOutput
 
@@ -25,20 +28,41 @@ class JudgedOutput(PolicyOutput):
     """A policy's output plus its disagreement with the expert.
 
     deviation_rad: the largest joint difference [rad] between the two chunks over the
-    rows the loop executes before the next chunk; gripper_disagrees: whether the two
-    chunks' gripper closures fall on different sides of 0.5 on any of those rows."""
+    rows the loop executes before the next chunk; deviation_m: the largest distance [m]
+    between their TCP positions on those rows (None where the judge has no FK);
+    gripper_disagrees: whether the two chunks' gripper closures fall on different sides
+    of 0.5 on any of those rows."""
 
     deviation_rad: float = 0.0
+    deviation_m: float | None = None
     gripper_disagrees: bool = False
 
 
-class JudgedPolicy:
-    """`policy`, with `judge` (the task's scripted expert) run on the same observation."""
+# Joint targets (7,) [rad] -> TCP position (3,) [m, world].
+Fk = Callable[[npt.NDArray[np.float64]], npt.NDArray[np.float64]]
 
-    def __init__(self, policy: Policy, judge: Policy, *, rows: int = 8):
+
+def tcp_position(model: Any, tcp_frame: str, home: npt.NDArray[np.float64]) -> Fk:
+    """`Fk` of a Pinocchio model's TCP frame (`PoseIK.fk`; `home` is only its IK rest)."""
+    from vlaconf.policies.ik import PoseIK
+
+    ik = PoseIK(model, tcp_frame, rest=home)
+
+    def fk(q: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        return ik.fk(q)[0]
+
+    return fk
+
+
+class JudgedPolicy:
+    """`policy`, with `judge` (the task's scripted expert) run on the same observation.
+    `fk` (TCP position of a joint row) adds the TCP distance: a joint threshold is coarse at
+    the hand (0.12 rad on the shoulder is about 7 cm at 0.6 m reach), a grasp misses by 1 cm."""
+
+    def __init__(self, policy: Policy, judge: Policy, *, rows: int = 8, fk: Fk | None = None):
         if rows < 1 or rows > policy.metadata.chunk:
             raise ValueError(f"rows {rows} not in 1..{policy.metadata.chunk}")
-        self.policy, self.judge, self.rows = policy, judge, rows
+        self.policy, self.judge, self.rows, self.fk = policy, judge, rows, fk
 
     @property
     def metadata(self) -> PolicyMetadata:
@@ -55,21 +79,31 @@ class JudgedPolicy:
         a, b = out.actions[:n], ref[:n]
         dev = float(np.max(np.abs(a[:, :7] - b[:, :7])))
         grip = bool(np.any((a[:, 7] > 0.5) != (b[:, 7] > 0.5)))
+        dist = None
+        if self.fk is not None:
+            dist = max(float(np.linalg.norm(self.fk(np.asarray(ra[:7], np.float64))
+                                            - self.fk(np.asarray(rb[:7], np.float64))))
+                       for ra, rb in zip(a, b, strict=True))
         return JudgedOutput(actions=out.actions, features=out.features, deviation_rad=dev,
-                            gripper_disagrees=grip)
+                            deviation_m=dist, gripper_disagrees=grip)
 
 
 class ExpertAgreement:
     """`ConfidenceSource` (runtime/assist.py) from `JudgedOutput`s: `p_low` while the newest
-    chunk deviates from the expert's by more than `threshold_rad` on any joint (or, with
-    `gripper`, opens or closes where the expert does not), no reading otherwise."""
+    chunk deviates from the expert's by more than `threshold_rad` on any joint, or (with
+    `threshold_m`) their TCPs part by more than `threshold_m` metres, or (with `gripper`) it
+    opens or closes where the expert does not; no reading otherwise."""
 
     name = "expert-agreement"
 
-    def __init__(self, threshold_rad: float = 0.15, *, gripper: bool = True, p_low: float = 0.0):
+    def __init__(self, threshold_rad: float = 0.15, *, threshold_m: float | None = None,
+                 gripper: bool = True, p_low: float = 0.0):
         if threshold_rad <= 0:
             raise ValueError(f"threshold_rad must be > 0, got {threshold_rad}")
-        self.threshold_rad, self.gripper, self.p_low = threshold_rad, gripper, p_low
+        if threshold_m is not None and not threshold_m > 0:
+            raise ValueError(f"threshold_m must be > 0, got {threshold_m}")
+        self.threshold_rad, self.threshold_m = threshold_rad, threshold_m
+        self.gripper, self.p_low = gripper, p_low
         self._low = False
 
     def reset(self) -> None:
@@ -79,7 +113,13 @@ class ExpertAgreement:
         if not isinstance(output, JudgedOutput):
             raise TypeError("ExpertAgreement needs the policy wrapped in JudgedPolicy "
                             "(sim only: the judge reads privileged state)")
-        self._low = output.deviation_rad > self.threshold_rad or (
+        far = False
+        if self.threshold_m is not None:
+            if output.deviation_m is None:
+                raise TypeError("ExpertAgreement(threshold_m=...) needs JudgedPolicy(fk=...): "
+                                "the judged output has no TCP distance")
+            far = output.deviation_m > self.threshold_m
+        self._low = far or output.deviation_rad > self.threshold_rad or (
             self.gripper and output.gripper_disagrees)
 
     def reading(self, obs: Observation) -> float | None:

@@ -67,3 +67,64 @@ def test_misuse_is_an_error() -> None:
         ExpertAgreement(0.0)
     with pytest.raises(ValueError, match="rows"):
         JudgedPolicy(ChunkPolicy(0.0), ChunkPolicy(0.0), rows=17)
+
+
+def _first_joint_fk(q: np.ndarray) -> np.ndarray:
+    """A stand-in TCP at 0.6 m reach on joint 1 alone (the chunks here move every joint)."""
+    return np.array([0.6 * np.cos(q[0]), 0.6 * np.sin(q[0]), 0.0])
+
+
+def test_tcp_distance_fires_where_the_joint_threshold_does_not() -> None:
+    judged = JudgedPolicy(ChunkPolicy(0.08), ChunkPolicy(0.0), rows=8, fk=_first_joint_fk)
+    out = judged.infer(_obs())
+    assert out.deviation_rad == pytest.approx(0.04)
+    assert out.deviation_m == pytest.approx(2 * 0.6 * np.sin(0.02))  # the chord of 0.04 rad
+    coarse = ExpertAgreement(0.12)
+    coarse.on_chunk(out)
+    assert coarse.reading(_obs()) is None  # 0.04 rad < 0.12: the joint test does not see 2.4 cm
+    fine = ExpertAgreement(0.12, threshold_m=0.01)
+    fine.on_chunk(out)
+    assert fine.reading(_obs()) == 0.0
+    fine.on_chunk(JudgedPolicy(ChunkPolicy(0.01), ChunkPolicy(0.0), fk=_first_joint_fk).infer(_obs()))
+    assert fine.reading(_obs()) is None  # 3 mm apart
+
+
+def test_tcp_threshold_needs_a_judge_with_fk() -> None:
+    assert JudgedPolicy(ChunkPolicy(0.0), ChunkPolicy(0.0)).infer(_obs()).deviation_m is None
+    with pytest.raises(TypeError, match="fk"):
+        ExpertAgreement(0.12, threshold_m=0.01).on_chunk(
+            JudgedPolicy(ChunkPolicy(0.0), ChunkPolicy(0.0)).infer(_obs()))
+    with pytest.raises(ValueError, match="threshold_m"):
+        ExpertAgreement(0.12, threshold_m=0.0)
+
+
+def test_tcp_position_is_the_robot_fk() -> None:
+    from vlaconf.drivers.description import load_robot
+    from vlaconf.policies.ik import PoseIK
+    from vlaconf.runtime.dagger import tcp_position
+
+    robot = load_robot("fr3")
+    home = np.asarray(robot.home, np.float64)
+    fk = tcp_position(robot.build_pinocchio(), robot.tcp_frame, home)
+    ref = PoseIK(robot.build_pinocchio(), robot.tcp_frame, rest=home).fk(home)[0]
+    np.testing.assert_allclose(fk(home), ref)
+    assert 0.2 < float(np.linalg.norm(fk(home)[:2])) < 0.8  # a TCP in front of the base
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (("--expert-trigger-m", "0.01"), "--expert-trigger-m needs --expert-trigger"),
+    (("--assist", "--expert-trigger", "0.12", "--expert-trigger-m", "-0.01"), "must be > 0 metres"),
+    (("--assist", "--expert-trigger", "0.12", "--expert-trigger-m", "nan"), "must be > 0 metres"),
+])
+def test_tcp_trigger_flags_are_checked(flags: tuple[str, ...], message: str) -> None:
+    from vlaconf.runtime.assist_profile import apply_defaults
+    from vlaconf.runtime.cli_args import check, parser
+
+    def checked(*argv: str) -> str | None:
+        args = parser().parse_args(["--task", "fold_towel", *argv])
+        apply_defaults(args)  # as the CLI does before `check`
+        return check(args)
+
+    problem = checked(*flags)
+    assert problem is not None and message in problem
+    assert checked("--assist", "--expert-trigger", "0.12", "--expert-trigger-m", "0.01") is None
