@@ -7,7 +7,9 @@ Runs one lockstep episode of the standard suite through the real control loop (a
 `bench/policy.py` does) and prints one line per inference (every `--every`-th): the control
 step, the TCP [m, world], the gripper width [m] and command, the chunk's closure every 4th row,
 the phase the task's scripted expert would be in from the same observation (its `phase`,
-computed on a copy of the observation; the expert does not act), and for each task key
+computed on a copy of the observation; the expert does not act), how far its chunk and the
+expert's part over the rows the loop executes (`dev_rad` on a joint, `dev_m` between TCPs:
+what `--expert-trigger` and `--expert-trigger-m` compare), and for each task key
 point (`sim/key_points.py`) the TCP minus the point and the auxiliary head's error
 (prediction minus truth) [m]. The last line is the task's final judged state.
 `--json` also writes the rows as JSON lines.
@@ -28,14 +30,17 @@ from vlaconf.policies.base import Observation, PolicyOutput
 from vlaconf.policies.builtin_vla import BuiltinVLA
 from vlaconf.policies.experts import build_expert
 from vlaconf.policies.vla_checkpoint import load
+from vlaconf.runtime.dagger import tcp_position
 from vlaconf.sim.key_points import POINT_NAMES, environment_state
 
 
 class Traced:
     """The VLA, recording what `infer` saw, did and believed; the expert only names a phase."""
 
-    def __init__(self, vla: BuiltinVLA, expert: Any, world: Any, points: tuple[str, ...]):
+    def __init__(self, vla: BuiltinVLA, expert: Any, world: Any, points: tuple[str, ...],
+                 fk: Any, rows: int = 8):
         self.vla, self.expert, self.world, self.points = vla, expert, world, points
+        self.fk, self.executed = fk, rows
         self.rows: list[dict[str, Any]] = []
 
     @property
@@ -64,16 +69,23 @@ class Traced:
         if trunk.key_points is not None and norm.env_mean is not None and norm.env_std is not None:
             raw = trunk.key_points.float().numpy()[0][:k]
             pred = (raw * norm.env_std[:k] + norm.env_mean[:k]).reshape(-1, 3).astype(np.float64)
+        dev_m = dev_rad = None
         try:
-            self.expert.infer(obs)
+            ref = self.expert.infer(obs).actions
             phase = str(getattr(self.expert, "phase", "-"))
+            n = min(self.executed, len(ref))  # the rows the loop executes, as JudgedPolicy compares
+            dev_rad = float(np.max(np.abs(out.actions[:n, :7] - ref[:n, :7])))
+            dev_m = max(float(np.linalg.norm(self.fk(a[:7]) - self.fk(b[:7])))
+                        for a, b in zip(out.actions[:n], ref[:n], strict=True))
         except Exception as exc:  # an expert that cannot plan from here: name the error
             phase = f"({type(exc).__name__})"
         tcp, _ = self.world.tcp_pose()
         row: dict[str, Any] = {
             "step": obs.step, "tcp": np.round(tcp, 3).tolist(),
             "width": round(float(obs.gripper_width), 4), "command": round(float(obs.gripper_command), 2),
-            "closure": np.round(out.actions[::4, 7], 2).tolist(), "phase": phase}
+            "closure": np.round(out.actions[::4, 7], 2).tolist(), "phase": phase,
+            "dev_rad": None if dev_rad is None else round(dev_rad, 3),
+            "dev_m": None if dev_m is None else round(dev_m, 4)}
         for j, name in enumerate(self.points):
             row[f"tcp-{name}"] = np.round(tcp - truth[j], 3).tolist()
             if pred is not None:
@@ -94,8 +106,9 @@ def run(ckpt_path: Path, task_name: str, seed: int) -> tuple[list[dict[str, Any]
     cfg = LoopConfig()
     stack = build_sim_stack(robot, task, cfg, realtime=False)
     expert = build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame)
+    fk = tcp_position(robot.build_pinocchio(), robot.tcp_frame, np.asarray(robot.home, np.float64))
     traced = Traced(BuiltinVLA(load(ckpt_path), threads=1), expert, stack.world,
-                    POINT_NAMES.get(task.name, ()))
+                    POINT_NAMES.get(task.name, ()), fk, rows=cfg.execute_steps)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=traced,
                        clock=stack.clock, env=stack.env, config=cfg)
     try:
