@@ -15,8 +15,7 @@ from vlaconf.policies.vla_train import TrainConfig, train
 from vlaconf.policies.vla_widen import add_context
 from vlaconf.tests.policies.test_vla_data import write_demos
 from vlaconf.tests.policies.test_vla_model import TINY
-
-POINTS = replace(TINY, keypoint_image=32, aux_points=1, keypoints=4)
+from vlaconf.tests.policies.test_vla_stages import STAGED as POINTS  # one key point, own stem
 
 
 @pytest.fixture(autouse=True)
