@@ -30,7 +30,8 @@ from vlaconf.policies.base import Observation, PolicyOutput
 from vlaconf.policies.builtin_vla import BuiltinVLA
 from vlaconf.policies.experts import build_expert
 from vlaconf.policies.vla_checkpoint import load
-from vlaconf.runtime.dagger import tcp_position
+from vlaconf.policies.vla_kinematics import TcpKinematics
+from vlaconf.runtime.dagger import chunk_deviation
 from vlaconf.sim.key_points import POINT_NAMES, environment_state
 
 
@@ -38,9 +39,9 @@ class Traced:
     """The VLA, recording what `infer` saw, did and believed; the expert only names a phase."""
 
     def __init__(self, vla: BuiltinVLA, expert: Any, world: Any, points: tuple[str, ...],
-                 fk: Any, rows: int = 8):
+                 kinematics: TcpKinematics, rows: int = 8):
         self.vla, self.expert, self.world, self.points = vla, expert, world, points
-        self.fk, self.executed = fk, rows
+        self.kinematics, self.executed = kinematics, rows
         self.rows: list[dict[str, Any]] = []
 
     @property
@@ -74,9 +75,7 @@ class Traced:
             ref = self.expert.infer(obs).actions
             phase = str(getattr(self.expert, "phase", "-"))
             n = min(self.executed, len(ref))  # the rows the loop executes, as JudgedPolicy compares
-            dev_rad = float(np.max(np.abs(out.actions[:n, :7] - ref[:n, :7])))
-            dev_m = max(float(np.linalg.norm(self.fk(a[:7]) - self.fk(b[:7])))
-                        for a, b in zip(out.actions[:n], ref[:n], strict=True))
+            dev_rad, dev_m, _ = chunk_deviation(out.actions[:n], ref[:n], self.kinematics)
         except Exception as exc:  # an expert that cannot plan from here: name the error
             phase = f"({type(exc).__name__})"
         tcp, _ = self.world.tcp_pose()
@@ -106,9 +105,10 @@ def run(ckpt_path: Path, task_name: str, seed: int) -> tuple[list[dict[str, Any]
     cfg = LoopConfig()
     stack = build_sim_stack(robot, task, cfg, realtime=False)
     expert = build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame)
-    fk = tcp_position(robot.build_pinocchio(), robot.tcp_frame, np.asarray(robot.home, np.float64))
+    kin = TcpKinematics(robot.build_pinocchio(), robot.tcp_frame,
+                        rest=np.asarray(robot.home, np.float64))
     traced = Traced(BuiltinVLA(load(ckpt_path), threads=1), expert, stack.world,
-                    POINT_NAMES.get(task.name, ()), fk, rows=cfg.execute_steps)
+                    POINT_NAMES.get(task.name, ()), kin, rows=cfg.execute_steps)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras, policy=traced,
                        clock=stack.clock, env=stack.env, config=cfg)
     try:

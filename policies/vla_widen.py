@@ -66,9 +66,11 @@ def add_context(path: str | Path, out: str | Path) -> VLACheckpoint:
     widened = VLACheckpoint(model=wide, vocab=ckpt.vocab, norm=ckpt.norm, camera=ckpt.camera,
                             record_size=ckpt.record_size, control_hz=ckpt.control_hz,
                             train=train, robot=ckpt.robot)
-    src = train_state_path(path)
+    src, dst = train_state_path(path), train_state_path(out)
     if src.is_file():
-        _pad_train_state(src, train_state_path(out), extra)
+        _pad_train_state(src, dst, extra)
+    else:  # a state left beside `out` by another run would not fit the copy's weights
+        dst.unlink(missing_ok=True)
     save(widened, out)
     return widened
 

@@ -215,12 +215,13 @@ def _judged(args: argparse.Namespace, stack: SimStack | HwStack, robot: RobotDes
     if not isinstance(stack, SimStack):
         raise ConfigError("--expert-trigger", args.expert_trigger,
                           "the expert judge reads simulator state: needs --robot sim")
-    from vlaconf.runtime.dagger import JudgedPolicy, tcp_position
+    from vlaconf.policies.vla_kinematics import TcpKinematics
+    from vlaconf.runtime.dagger import JudgedPolicy
 
     model = robot.build_pinocchio()
-    fk = (None if args.expert_trigger_m is None
-          else tcp_position(model, robot.tcp_frame, np.asarray(robot.home, np.float64)))
-    return JudgedPolicy(policy, build_expert(stack.world, model, robot.tcp_frame), fk=fk)
+    kin = (None if args.expert_trigger_m is None  # FK only where the TCP threshold reads it
+           else TcpKinematics(model, robot.tcp_frame, rest=np.asarray(robot.home, np.float64)))
+    return JudgedPolicy(policy, build_expert(stack.world, model, robot.tcp_frame), kinematics=kin)
 
 
 async def run(args: argparse.Namespace, console: Console) -> list[EpisodeResult]:

@@ -13,9 +13,8 @@ from states the policy itself reached: HG-DAgger's corrective data, which
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -38,31 +37,38 @@ class JudgedOutput(PolicyOutput):
     gripper_disagrees: bool = False
 
 
-# Joint targets (7,) [rad] -> TCP position (3,) [m, world].
-Fk = Callable[[npt.NDArray[np.float64]], npt.NDArray[np.float64]]
+class Kinematics(Protocol):
+    """TCP poses of joint rows: q (N, 7) [rad] -> positions (N, 3) [m, world] and rotations
+    (N, 3, 3) (`policies.vla_kinematics.TcpKinematics`, Pinocchio FK)."""
+
+    def poses(self, q: npt.ArrayLike) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        ...
 
 
-def tcp_position(model: Any, tcp_frame: str, home: npt.NDArray[np.float64]) -> Fk:
-    """`Fk` of a Pinocchio model's TCP frame (`PoseIK.fk`; `home` is only its IK rest)."""
-    from vlaconf.policies.ik import PoseIK
-
-    ik = PoseIK(model, tcp_frame, rest=home)
-
-    def fk(q: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        return ik.fk(q)[0]
-
-    return fk
+def chunk_deviation(a: npt.NDArray[Any], b: npt.NDArray[Any], kinematics: Kinematics | None = None
+                    ) -> tuple[float, float | None, bool]:
+    """Two chunks' rows (n, 8) -> (largest joint difference [rad], largest TCP distance [m]
+    or None without `kinematics`, whether their closures fall on different sides of 0.5)."""
+    dev = float(np.max(np.abs(a[:, :7] - b[:, :7])))
+    grip = bool(np.any((a[:, 7] > 0.5) != (b[:, 7] > 0.5)))
+    dist = None
+    if kinematics is not None:
+        pa, _ = kinematics.poses(a[:, :7])
+        pb, _ = kinematics.poses(b[:, :7])
+        dist = float(np.max(np.linalg.norm(pa - pb, axis=1)))
+    return dev, dist, grip
 
 
 class JudgedPolicy:
     """`policy`, with `judge` (the task's scripted expert) run on the same observation.
-    `fk` (TCP position of a joint row) adds the TCP distance: a joint threshold is coarse at
-    the hand (0.12 rad on the shoulder is about 7 cm at 0.6 m reach), a grasp misses by 1 cm."""
+    `kinematics` adds the TCP distance: a joint threshold is coarse at the hand (0.12 rad on
+    the shoulder is about 7 cm at 0.6 m reach), a grasp misses by 1 cm."""
 
-    def __init__(self, policy: Policy, judge: Policy, *, rows: int = 8, fk: Fk | None = None):
+    def __init__(self, policy: Policy, judge: Policy, *, rows: int = 8,
+                 kinematics: Kinematics | None = None):
         if rows < 1 or rows > policy.metadata.chunk:
             raise ValueError(f"rows {rows} not in 1..{policy.metadata.chunk}")
-        self.policy, self.judge, self.rows, self.fk = policy, judge, rows, fk
+        self.policy, self.judge, self.rows, self.kinematics = policy, judge, rows, kinematics
 
     @property
     def metadata(self) -> PolicyMetadata:
@@ -76,14 +82,7 @@ class JudgedPolicy:
         out = self.policy.infer(obs)
         ref = self.judge.infer(obs).actions
         n = min(self.rows, len(out.actions), len(ref))
-        a, b = out.actions[:n], ref[:n]
-        dev = float(np.max(np.abs(a[:, :7] - b[:, :7])))
-        grip = bool(np.any((a[:, 7] > 0.5) != (b[:, 7] > 0.5)))
-        dist = None
-        if self.fk is not None:
-            dist = max(float(np.linalg.norm(self.fk(np.asarray(ra[:7], np.float64))
-                                            - self.fk(np.asarray(rb[:7], np.float64))))
-                       for ra, rb in zip(a, b, strict=True))
+        dev, dist, grip = chunk_deviation(out.actions[:n], ref[:n], self.kinematics)
         return JudgedOutput(actions=out.actions, features=out.features, deviation_rad=dev,
                             deviation_m=dist, gripper_disagrees=grip)
 
@@ -116,7 +115,7 @@ class ExpertAgreement:
         far = False
         if self.threshold_m is not None:
             if output.deviation_m is None:
-                raise TypeError("ExpertAgreement(threshold_m=...) needs JudgedPolicy(fk=...): "
+                raise TypeError("ExpertAgreement(threshold_m=...) needs JudgedPolicy(kinematics=...): "
                                 "the judged output has no TCP distance")
             far = output.deviation_m > self.threshold_m
         self._low = far or output.deviation_rad > self.threshold_rad or (

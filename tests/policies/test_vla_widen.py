@@ -100,3 +100,14 @@ def test_cli_writes_the_copy_and_names_errors(trained: Path, tmp_path: Path,
     assert "aux_in_context=true columns=" in capsys.readouterr().out
     assert main(["add-context", str(trained), "--out", str(trained)]) == 2
     assert "--out is the checkpoint being read" in capsys.readouterr().err
+
+
+def test_a_copy_without_a_source_state_leaves_no_stale_one(trained: Path, tmp_path: Path) -> None:
+    bare = tmp_path / "bare.safetensors"
+    ck.save(ck.load(trained), bare)  # weights alone, no train state beside them
+    out = tmp_path / "w.safetensors"
+    add_context(trained, out)
+    assert ck.train_state_path(out).is_file()
+    add_context(bare, out)  # over the earlier copy: its padded state belongs to another run
+    assert not ck.train_state_path(out).is_file()
+    assert ck.load(out).model.cfg.aux_in_context

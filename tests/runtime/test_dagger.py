@@ -69,13 +69,17 @@ def test_misuse_is_an_error() -> None:
         JudgedPolicy(ChunkPolicy(0.0), ChunkPolicy(0.0), rows=17)
 
 
-def _first_joint_fk(q: np.ndarray) -> np.ndarray:
+class FirstJointArm:
     """A stand-in TCP at 0.6 m reach on joint 1 alone (the chunks here move every joint)."""
-    return np.array([0.6 * np.cos(q[0]), 0.6 * np.sin(q[0]), 0.0])
+
+    def poses(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        q = np.asarray(q).reshape(-1, 7)
+        pos = np.stack([0.6 * np.cos(q[:, 0]), 0.6 * np.sin(q[:, 0]), np.zeros(len(q))], axis=1)
+        return pos, np.tile(np.eye(3), (len(q), 1, 1))
 
 
 def test_tcp_distance_fires_where_the_joint_threshold_does_not() -> None:
-    judged = JudgedPolicy(ChunkPolicy(0.08), ChunkPolicy(0.0), rows=8, fk=_first_joint_fk)
+    judged = JudgedPolicy(ChunkPolicy(0.08), ChunkPolicy(0.0), rows=8, kinematics=FirstJointArm())
     out = judged.infer(_obs())
     assert out.deviation_rad == pytest.approx(0.04)
     assert out.deviation_m == pytest.approx(2 * 0.6 * np.sin(0.02))  # the chord of 0.04 rad
@@ -85,30 +89,48 @@ def test_tcp_distance_fires_where_the_joint_threshold_does_not() -> None:
     fine = ExpertAgreement(0.12, threshold_m=0.01)
     fine.on_chunk(out)
     assert fine.reading(_obs()) == 0.0
-    fine.on_chunk(JudgedPolicy(ChunkPolicy(0.01), ChunkPolicy(0.0), fk=_first_joint_fk).infer(_obs()))
+    fine.on_chunk(JudgedPolicy(ChunkPolicy(0.01), ChunkPolicy(0.0), kinematics=FirstJointArm()).infer(_obs()))
     assert fine.reading(_obs()) is None  # 3 mm apart
 
 
 def test_tcp_threshold_needs_a_judge_with_fk() -> None:
     assert JudgedPolicy(ChunkPolicy(0.0), ChunkPolicy(0.0)).infer(_obs()).deviation_m is None
-    with pytest.raises(TypeError, match="fk"):
+    with pytest.raises(TypeError, match="kinematics"):
         ExpertAgreement(0.12, threshold_m=0.01).on_chunk(
             JudgedPolicy(ChunkPolicy(0.0), ChunkPolicy(0.0)).infer(_obs()))
     with pytest.raises(ValueError, match="threshold_m"):
         ExpertAgreement(0.12, threshold_m=0.0)
 
 
-def test_tcp_position_is_the_robot_fk() -> None:
+def test_the_cli_judge_measures_the_simulated_tcp() -> None:
+    """`--expert-trigger-m` gives the judge the robot's FK, in the frame the simulator's TCP
+    is in: FK of the reset pose equals MuJoCo's TCP position."""
     from vlaconf.drivers.description import load_robot
-    from vlaconf.policies.ik import PoseIK
-    from vlaconf.runtime.dagger import tcp_position
+    from vlaconf.policies.experts import build_expert
+    from vlaconf.runtime.assist_profile import apply_defaults
+    from vlaconf.runtime.cli import _judged
+    from vlaconf.runtime.cli_args import parser
+    from vlaconf.runtime.config import LoopConfig
+    from vlaconf.runtime.sim_stack import build_sim_stack
+    from vlaconf.sim.task_config import load_task
 
-    robot = load_robot("fr3")
-    home = np.asarray(robot.home, np.float64)
-    fk = tcp_position(robot.build_pinocchio(), robot.tcp_frame, home)
-    ref = PoseIK(robot.build_pinocchio(), robot.tcp_frame, rest=home).fk(home)[0]
-    np.testing.assert_allclose(fk(home), ref)
-    assert 0.2 < float(np.linalg.norm(fk(home)[:2])) < 0.8  # a TCP in front of the base
+    robot, task = load_robot("fr3"), load_task("cup_on_table")
+    stack = build_sim_stack(robot, task, LoopConfig(), realtime=False)
+    try:
+        expert = build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame)
+        for extra, measured in (((), False), (("--expert-trigger-m", "0.02"), True)):
+            args = parser().parse_args(["--task", "cup_on_table", "--assist",
+                                        "--expert-trigger", "0.5", *extra])
+            apply_defaults(args)
+            judged = _judged(args, stack, robot, expert)
+            assert isinstance(judged, JudgedPolicy) and (judged.kinematics is not None) == measured
+        assert judged.kinematics is not None
+        home = np.asarray(robot.home, np.float64)
+        stack.world.reset(0, start_pose=home)
+        pos, _ = judged.kinematics.poses(home[None])
+        np.testing.assert_allclose(pos[0], stack.world.tcp_pose()[0], atol=1e-4)
+    finally:
+        stack.close()
 
 
 @pytest.mark.parametrize(("flags", "message"), [
