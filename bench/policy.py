@@ -2,7 +2,7 @@
 
     python bench/policy.py [--checkpoint CKPT] [--episodes 50] [--seed 0] [--tasks T ...]
                            [--flow-steps 10] [--iters 200] [--no-episodes] [--workers 1]
-                           [--noise-scale 0] [--execute-steps 8]
+                           [--noise-scale 0] [--execute-steps 8] [--oracle-points]
 
 Prints `policy_infer_p50_ms=`, `policy_infer_p99_ms=` (one `infer` call: 1280x720 frame
 resize, trunk once, `--flow-steps` Euler steps, de-normalisation; batch 1, one torch
@@ -16,6 +16,8 @@ The issue's target band is 50-90 % per task; a rate outside it is printed as mea
 Each failed seed is printed as a comment with the task's final judged state (`TaskStatus`:
 e.g. the duck's lid angle and position, the towel's mirror and corner distances), so a
 rate of 0 says which stage the policy did not reach.
+`--oracle-points` is a diagnostic, never a result: the flow head's key-point context is the
+simulator's truth instead of the VLA's estimate (`bench/vla_oracle.py`).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import multiprocessing as mp
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,6 +40,9 @@ from vlaconf.policies.vla_checkpoint import VLACheckpoint, load
 from vlaconf.policies.vla_model import VLAConfig, VLAModel
 from vlaconf.policies.vla_targets import Normaliser
 from vlaconf.policies.vla_vocab import Vocab
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from vla_oracle import OraclePoints
 
 
 def random_checkpoint() -> VLACheckpoint:
@@ -79,6 +85,7 @@ class RunOptions:
     noise_scale: float = 0.0  # the flow's starting noise; 0 = from the origin, 1 = as trained
     execute_steps: int | None = None  # chunk rows per inference; None = the loop config's
     gripper_levels: tuple[float, ...] | None = None  # nearest closure sent; None = > 0.5
+    oracle_points: bool = False  # the head's key-point context from the sim's truth (vla_oracle)
 
 
 def describe(status: object, reason: str) -> str:
@@ -116,8 +123,11 @@ def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], opts
     if opts.execute_steps is not None:
         cfg = cfg.model_copy(update={"execute_steps": opts.execute_steps})
     stack = build_sim_stack(robot, task, cfg, realtime=False)
-    policy = BuiltinVLA(ckpt, flow_steps=opts.flow_steps, threads=1,
-                        noise_scale=opts.noise_scale, gripper_levels=opts.gripper_levels)
+    policy: BuiltinVLA | OraclePoints = BuiltinVLA(
+        ckpt, flow_steps=opts.flow_steps, threads=1, noise_scale=opts.noise_scale,
+        gripper_levels=opts.gripper_levels)
+    if opts.oracle_points:
+        policy = OraclePoints(policy)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
                        policy=policy, clock=stack.clock, env=stack.env, config=cfg)
     failed: list[Failure] = []
@@ -172,15 +182,23 @@ def main() -> None:
     p.add_argument("--gripper-levels", type=float, nargs="+", default=None,
                    help="send the sampled closure as the nearest of these (e.g. 0 0.2 1: the "
                         "towel expert's approach); default: closed above 0.5, else open")
+    p.add_argument("--oracle-points", action="store_true",
+                   help="diagnostic: the head's key-point context is the simulator's truth "
+                        "(bench/vla_oracle.py; needs an aux_in_context checkpoint)")
     args = p.parse_args()
     opts = RunOptions(flow_steps=args.flow_steps, noise_scale=args.noise_scale,
                       execute_steps=args.execute_steps,
                       gripper_levels=None if args.gripper_levels is None
-                      else tuple(args.gripper_levels))
+                      else tuple(args.gripper_levels), oracle_points=args.oracle_points)
     if opts.gripper_levels is not None:  # the policy's own check, before any episode starts
         BuiltinVLA(random_checkpoint(), gripper_levels=opts.gripper_levels)
     torch.set_num_threads(1)
     ckpt = load(args.checkpoint) if args.checkpoint else random_checkpoint()
+    if opts.oracle_points:  # its refusal before any episode starts
+        try:
+            OraclePoints(BuiltinVLA(ckpt, threads=1))
+        except ValueError as exc:
+            p.error(str(exc))
     p50, p99 = bench_infer(ckpt, args.flow_steps, args.iters)
     print(f"policy_infer_p50_ms={p50:.2f}")
     print(f"policy_infer_p99_ms={p99:.2f}")

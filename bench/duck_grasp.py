@@ -1,0 +1,102 @@
+"""Built-in VLA on duck_into_cooker: where each episode's first duck grasp lands.
+
+    python bench/duck_grasp.py --checkpoint CKPT [--seeds 0 10] [--workers 2]
+
+Runs seeds [a, b) of the standard suite through `bench/vla_trace.py`'s traced loop and
+prints, per seed, the first close command with the TCP below `--below` (0.1 m, so not the
+knob, whose ball stands higher): the duck's true position, the TCP there, the TCP minus the
+duck [mm], the duck's key-point error at that close and at the first frame [mm], the TCP
+minus where the VLA's own estimate put the duck (what it aimed at), the width 5 inferences
+later (about 0 on air), and the outcome. Then the least-squares slope of the grasp's x and
+y on the duck's: 1 is a grasp that follows the duck, 0 one that goes to the same place
+whatever the layout (the demos' mean), between the two a pull towards the mean.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def first_grasp(rows: list[dict[str, Any]], below: float) -> dict[str, Any] | None:
+    """The measures of the first low close command in a trace (None if there is none)."""
+    i = next((k for k in range(1, len(rows)) if rows[k]["command"] >= 0.99
+              and rows[k - 1]["command"] < 0.99 and rows[k]["tcp"][2] < below), None)
+    if i is None:
+        return None
+    r = rows[i]
+    tcp = np.asarray(r["tcp"])
+    duck = tcp - np.asarray(r["tcp-duck"])
+    return {"step": r["step"], "tcp": tcp, "duck": duck, "off_mm": (tcp - duck) * 1e3,
+            "err_mm": float(np.linalg.norm(r["err-duck"][:2])) * 1e3,
+            "err0_mm": float(np.linalg.norm(rows[0]["err-duck"][:2])) * 1e3,
+            "aim_mm": (tcp - duck - np.asarray(r["err-duck"])) * 1e3,
+            "width_mm": rows[min(i + 5, len(rows) - 1)]["width"] * 1e3}
+
+
+def _one(job: tuple[str, int, float]) -> tuple[int, dict[str, Any] | None, str]:
+    import torch
+    from vla_trace import run
+
+    torch.set_num_threads(1)
+    ckpt, seed, below = job
+    rows, final = run(Path(ckpt), "duck_into_cooker", seed)
+    return seed, first_grasp(rows, below), final
+
+
+def slope(x: np.ndarray, y: np.ndarray) -> float:
+    """Least-squares slope of y on x (nan with fewer than 3 points or no spread)."""
+    if len(x) < 3 or float(np.ptp(x)) == 0.0:
+        return float("nan")
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--seeds", type=int, nargs=2, default=(0, 10), metavar=("FIRST", "END"))
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--below", type=float, default=0.1, help="TCP height [m] under which a close "
+                   "counts as a duck grasp")
+    args = p.parse_args()
+    if not 0 <= args.seeds[0] < args.seeds[1]:
+        p.error(f"--seeds must be FIRST < END, both >= 0; got {args.seeds}")
+    if args.workers < 1:
+        p.error(f"--workers must be at least 1, got {args.workers}")
+    jobs = [(str(args.checkpoint), s, args.below) for s in range(*args.seeds)]
+    with mp.get_context("spawn").Pool(args.workers) as pool:
+        results = sorted(pool.map(_one, jobs), key=lambda t: t[0])
+    got = []
+    for seed, m, final in results:
+        ok = "success=True" in final
+        if m is None:
+            print(f"seed={seed} grasped=never success={ok}")
+            continue
+        got.append(m)
+        d, t, o, a = m["duck"], m["tcp"], m["off_mm"], m["aim_mm"]
+        print(f"seed={seed} step={m['step']} duck_xy=({d[0]:.3f},{d[1]:.3f}) "
+              f"tcp_xy=({t[0]:.3f},{t[1]:.3f}) off_mm=({o[0]:+.0f},{o[1]:+.0f},{o[2]:+.0f}) "
+              f"err_mm={m['err_mm']:.0f} err_first_frame_mm={m['err0_mm']:.0f} "
+              f"aim_mm=({a[0]:+.0f},{a[1]:+.0f}) width_after_mm={m['width_mm']:.1f} success={ok}")
+    if got:
+        duck = np.array([m["duck"][:2] for m in got])
+        tcp = np.array([m["tcp"][:2] for m in got])
+        off = np.linalg.norm(np.array([m["off_mm"][:2] for m in got]), axis=1)
+        print(f"grasp_median_xy_off_mm={float(np.median(off)):.1f} "
+              f"grasp_median_key_point_err_mm={float(np.median([m['err_mm'] for m in got])):.1f} "
+              f"grasp_median_first_frame_err_mm={float(np.median([m['err0_mm'] for m in got])):.1f} "
+              f"grasp_slope_x={slope(duck[:, 0], tcp[:, 0]):.2f} "
+              f"grasp_slope_y={slope(duck[:, 1], tcp[:, 1]):.2f} "
+              f"grasp_on_duck={sum(m['width_mm'] > 2.0 for m in got)}/{len(got)}")
+    print(f"success={sum('success=True' in f for _, _, f in results)}/{len(results)}")
+
+
+if __name__ == "__main__":
+    main()

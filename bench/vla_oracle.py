@@ -1,0 +1,67 @@
+"""A diagnostic: the built-in VLA with the simulator's true key points in its head's context.
+
+`bench/policy.py --oracle-points` runs episodes with this wrapper. A checkpoint with
+`aux_in_context` (`vlaconf-policy add-context`) feeds the flow head its own key-point
+estimate; here the auxiliary head's output is replaced, at every inference, by the true
+points of `obs.sim_state` (normalised as the head's targets; a slot the task lacks keeps
+the head's own value). The success rate it gives bounds what a better estimate alone could
+buy: if it barely moves, the head does not act on its context and a better estimate will
+not help. A robot has no such input: this never runs outside a bench.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from vlaconf.policies.base import Observation, PolicyOutput
+from vlaconf.policies.builtin_vla import BuiltinVLA
+from vlaconf.sim.key_points import environment_state
+
+
+class _TrueHead(nn.Module):
+    """Stands in for the auxiliary head: the truth where set, the head's output elsewhere."""
+
+    def __init__(self, head: nn.Module):
+        super().__init__()
+        self.head = head
+        self.truth: Tensor | None = None
+
+    def forward(self, xy: Tensor) -> Tensor:
+        out: Tensor = self.head(xy)
+        if self.truth is None:
+            return out
+        truth = self.truth[:, : out.shape[1]].to(out.dtype)  # the model's aux_points of 4
+        return torch.where(torch.isnan(truth), out, truth)
+
+
+class OraclePoints:
+    """`vla` acting on the true key points (its model's auxiliary head is swapped in place)."""
+
+    def __init__(self, vla: BuiltinVLA):
+        if not vla.cfg.aux_in_context or vla.model.aux_head is None:
+            raise ValueError("--oracle-points needs a checkpoint whose head takes its key points "
+                             "(model.aux_in_context; see vlaconf-policy add-context)")
+        if vla.ckpt.norm.env_mean is None:
+            raise ValueError("--oracle-points needs the checkpoint's key-point normaliser "
+                             "(norm.env_mean), which this one lacks")
+        self.vla = vla
+        self.true_head = _TrueHead(vla.model.aux_head)
+        vla.model.aux_head = self.true_head
+
+    @property
+    def metadata(self) -> Any:
+        return self.vla.metadata
+
+    def __getattr__(self, name: str) -> Any:  # tap widths, features: the VLA's own
+        return getattr(self.vla, name)
+
+    def reset(self, *, instruction: str, seed: int) -> None:
+        self.vla.reset(instruction=instruction, seed=seed)
+
+    def infer(self, obs: Observation) -> PolicyOutput:
+        env = self.vla.ckpt.norm.norm_env(environment_state(obs.sim_state))
+        self.true_head.truth = torch.from_numpy(env)[None]
+        return self.vla.infer(obs)
