@@ -71,6 +71,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="dilations of 3x3 convs on the keypoint stem's half-size branch (default none)")
     t.add_argument("--aux-in-context", action="store_true",
                    help="give the head the predicted key points and the raw proprio")
+    t.add_argument("--context-dropout", type=float, default=None, metavar="P",
+                   help="share of samples whose head sees only the key points and raw proprio "
+                        "(aux_in_context models; docs/policy.md)")
     t.add_argument("--flow-samples", type=int, default=None,
                    help="flow-matching draws per sample and trunk pass")
     t.add_argument("--attention", choices=("math", "default"), default=None,
@@ -205,6 +208,10 @@ def main(argv: list[str] | None = None) -> int:
                           model=_model_config(args))
         if args.flow_samples is not None:
             cfg = replace(cfg, flow_samples=args.flow_samples)
+        if args.context_dropout is not None:
+            if not 0.0 <= args.context_dropout <= 1.0:
+                raise ValueError(f"--context-dropout must be in [0, 1], got {args.context_dropout}")
+            cfg = replace(cfg, context_dropout=args.context_dropout)
         if args.attention is not None:
             cfg = replace(cfg, attention=args.attention)
         if args.layouts:

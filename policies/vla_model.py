@@ -364,6 +364,23 @@ class VLAModel(nn.Module):
         return self.keypoint_stem is not None and not any(
             p.requires_grad for m in self.keypoint_path() for p in m.parameters())
 
+    def drop_learned_context(self, context: Tensor, p: float,
+                             generator: torch.Generator | None = None) -> Tensor:
+        """context (B, C) with the learned features (pooled visual tokens, proprio token,
+        keypoint projection) zeroed on a random share `p` of the rows, leaving the predicted
+        key points and the raw proprio of `aux_in_context`: modality dropout, so the head
+        must also act from the points and cannot lean on the learned features alone."""
+        if not self.cfg.aux_in_context:
+            raise ValueError("context dropout needs model.aux_in_context (the key points and "
+                             "proprio the head keeps); see vlaconf-policy add-context")
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"context dropout must be in [0, 1], got {p}")
+        learned = self.context_dim - 3 * self.cfg.aux_points - self.cfg.state_dim
+        drop = torch.rand(context.shape[0], generator=generator, device=context.device) < p
+        keep = torch.ones_like(context)
+        keep[drop, :learned] = 0.0
+        return context * keep
+
     def velocity(self, x_t: Tensor, t: Tensor, context: Tensor) -> Tensor:
         """x_t (B, H, A) noisy normalised chunk; t (B,) in [0, 1]; context (B, C) -> (B, H, A)."""
         b = x_t.shape[0]
@@ -374,16 +391,21 @@ class VLAModel(nn.Module):
 
     def loss(self, image: Tensor, words: Tensor, word_mask: Tensor, state: Tensor,
              actions: Tensor, action_valid: Tensor, generator: torch.Generator | None = None,
-             *, flow_samples: int = 1, env: Tensor | None = None, aux_weight: float = 1.0
-             ) -> Tensor:
+             *, flow_samples: int = 1, env: Tensor | None = None, aux_weight: float = 1.0,
+             context_dropout: float = 0.0) -> Tensor:
         """Flow-matching MSE (+ the auxiliary key-point loss). actions (B, H, A) normalised;
         action_valid (B, H) bool marks rows inside the episode (padding rows past the end
         are down-weighted, not dropped: they repeat the last action, i.e. 'stay').
         flow_samples: (noise, t) draws per sample on one trunk pass (the head is cheap, the
-        trunk is not). env (B, 3 * aux_points) normalised key points, NaN where absent."""
+        trunk is not). env (B, 3 * aux_points) normalised key points, NaN where absent.
+        context_dropout: the share of samples whose head sees only the key points and the
+        raw proprio (`drop_learned_context`); 0 draws nothing, so the loss is as before."""
         out = self.trunk(image, words, word_mask, state)
         n = max(1, flow_samples)
-        ctx = out.context.repeat(n, 1)
+        context = out.context
+        if context_dropout > 0:
+            context = self.drop_learned_context(context, context_dropout, generator)
+        ctx = context.repeat(n, 1)
         target = actions.repeat(n, 1, 1)
         b = target.shape[0]
         noise = torch.randn(target.shape, generator=generator, device=actions.device)

@@ -76,6 +76,10 @@ class TrainConfig:
     # the trunk, so 4 draws give the head 4x the flow-matching signal at ~10 % more time.
     flow_samples: int = 4
     aux_weight: float = 1.0  # auxiliary key-point loss (models with aux_points > 0)
+    # Share of samples whose head sees only the key points and raw proprio (aux_in_context
+    # models). Off by default: z1's head, widened to take the points, acted the same on the
+    # true ones (bench/policy.py --oracle-points), so it had learned to ignore them.
+    context_dropout: float = 0.0
     # Decay of the weight average the checkpoint holds (0 = the last step's weights). With
     # the warm-up of `vla_ema` a run of a few thousand steps averages its last few hundred:
     # the 60-minute runs on two cores are 3-6 k steps of batch 64.
@@ -286,7 +290,8 @@ def _step_loss(model: VLAModel, b: dict[str, torch.Tensor], cfg: TrainConfig,
     else:
         loss = model.loss(b["image"], b["words"], b["word_mask"], b["state"], b["actions"],
                           b["action_valid"], generator=gen, flow_samples=cfg.flow_samples,
-                          env=None if frozen else b.get("env"), aux_weight=cfg.aux_weight)
+                          env=None if frozen else b.get("env"), aux_weight=cfg.aux_weight,
+                          context_dropout=cfg.context_dropout)
     if layouts is not None and not frozen:
         img, env = layouts.batch(rng, cfg.layout_batch)
         loss = loss + cfg.layout_weight * key_point_loss(model.locate(img), env)
@@ -308,6 +313,9 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
     else:
         model = None
         provenance = {}
+    if cfg.context_dropout and not (model.cfg if model else cfg.model).aux_in_context:
+        raise ValueError(f"--context-dropout {cfg.context_dropout} needs a model whose head takes "
+                         "the key points (model.aux_in_context; vlaconf-policy add-context)")
     demos = load_demos(demo_dirs, (model.cfg if model else cfg.model).input_size,
                        camera=cfg.camera, max_episodes=cfg.max_episodes, corrections=fixes)
     if model is None:
@@ -343,6 +351,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "steps_in_demos": len(demos), "tasks": sorted(set(demos.tasks)),
                        "batch": cfg.batch, "lr": cfg.lr, "bf16": cfg.bf16,
                        "flow_samples": cfg.flow_samples, "aux_weight": cfg.aux_weight,
+                       "context_dropout": cfg.context_dropout,
                        "attention": cfg.attention, "task_balance": sampler.balanced,
                        "layouts": [str(p) for p in cfg.layouts],
                        "layout_frames": 0 if layouts is None else len(layouts.frames),
