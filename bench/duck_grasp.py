@@ -15,7 +15,6 @@ whatever the layout (the demos' mean), between the two a pull towards the mean.
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import sys
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from vla_trace import add_seed_args, map_seeds
 
 
 def first_grasp(rows: list[dict[str, Any]], below: float) -> dict[str, Any] | None:
@@ -61,18 +61,11 @@ def slope(x: np.ndarray, y: np.ndarray) -> float:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--checkpoint", type=Path, required=True)
-    p.add_argument("--seeds", type=int, nargs=2, default=(0, 10), metavar=("FIRST", "END"))
-    p.add_argument("--workers", type=int, default=1)
+    add_seed_args(p, (0, 10))
     p.add_argument("--below", type=float, default=0.1, help="TCP height [m] under which a close "
                    "counts as a duck grasp")
     args = p.parse_args()
-    if not 0 <= args.seeds[0] < args.seeds[1]:
-        p.error(f"--seeds must be FIRST < END, both >= 0; got {args.seeds}")
-    if args.workers < 1:
-        p.error(f"--workers must be at least 1, got {args.workers}")
-    jobs = [(str(args.checkpoint), s, args.below) for s in range(*args.seeds)]
-    with mp.get_context("spawn").Pool(args.workers) as pool:
-        results = sorted(pool.map(_one, jobs), key=lambda t: t[0])
+    results = map_seeds(p, args, _one, args.below)
     got = []
     for seed, m, final in results:
         ok = "success=True" in final

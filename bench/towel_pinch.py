@@ -17,7 +17,6 @@ medians. The expert tolerates about +-5 mm (its `xy_tol` docstring).
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import sys
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from vla_trace import add_seed_args, map_seeds
 
 CORNERS = ("corner00", "corner0n", "cornern0", "cornernn")
 # The two corners the expert may grasp (`ScriptedTowelExpert._fold`) and the fold line's.
@@ -82,16 +82,9 @@ def _one(job: tuple[str, int]) -> tuple[int, dict[str, Any] | None, str]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--checkpoint", type=Path, required=True)
-    p.add_argument("--seeds", type=int, nargs=2, default=(0, 8), metavar=("FIRST", "END"))
-    p.add_argument("--workers", type=int, default=1)
+    add_seed_args(p, (0, 8))
     args = p.parse_args()
-    if not 0 <= args.seeds[0] < args.seeds[1]:
-        p.error(f"--seeds must be FIRST < END, both >= 0; got {args.seeds}")
-    if args.workers < 1:
-        p.error(f"--workers must be at least 1, got {args.workers}")
-    jobs = [(str(args.checkpoint), s) for s in range(*args.seeds)]
-    with mp.get_context("spawn").Pool(args.workers) as pool:
-        results = sorted(pool.map(_one, jobs), key=lambda t: t[0])
+    results = map_seeds(p, args, _one)
     got = []
     for seed, m, final in results:
         ok = "success=True" in final

@@ -11,10 +11,9 @@ not help. A robot has no such input: this never runs outside a bench.
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 from torch import Tensor, nn
+from vla_trace import Wrapped  # bench/ is on sys.path wherever this module is imported
 
 from vlaconf.policies.base import Observation, PolicyOutput
 from vlaconf.policies.builtin_vla import BuiltinVLA
@@ -37,7 +36,7 @@ class _TrueHead(nn.Module):
         return torch.where(torch.isnan(truth), out, truth)
 
 
-class OraclePoints:
+class OraclePoints(Wrapped):
     """`vla` acting on the true key points (its model's auxiliary head is swapped in place)."""
 
     def __init__(self, vla: BuiltinVLA):
@@ -50,13 +49,6 @@ class OraclePoints:
         self.vla = vla
         self.true_head = _TrueHead(vla.model.aux_head)
         vla.model.aux_head = self.true_head
-
-    @property
-    def metadata(self) -> Any:
-        return self.vla.metadata
-
-    def __getattr__(self, name: str) -> Any:  # tap widths, features: the VLA's own
-        return getattr(self.vla, name)
 
     def reset(self, *, instruction: str, seed: int) -> None:
         self.vla.reset(instruction=instruction, seed=seed)

@@ -20,6 +20,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import multiprocessing as mp
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +37,23 @@ from vlaconf.runtime.dagger import chunk_deviation
 from vlaconf.sim.key_points import POINT_NAMES, environment_state
 
 
-class Traced:
+class Wrapped:
+    """A bench wrapper of a `BuiltinVLA` (set `self.vla` first): metadata, tap widths and
+    features are the VLA's own."""
+
+    vla: BuiltinVLA
+
+    @property
+    def metadata(self) -> Any:
+        return self.vla.metadata
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "vla":  # not set yet: no recursion through __getattr__
+            raise AttributeError(name)
+        return getattr(self.vla, name)
+
+
+class Traced(Wrapped):
     """The VLA, recording what `infer` saw, did and believed; the expert only names a phase."""
 
     def __init__(self, vla: BuiltinVLA, expert: Any, world: Any, points: tuple[str, ...],
@@ -43,13 +61,6 @@ class Traced:
         self.vla, self.expert, self.world, self.points = vla, expert, world, points
         self.kinematics, self.executed = kinematics, rows
         self.rows: list[dict[str, Any]] = []
-
-    @property
-    def metadata(self) -> Any:
-        return self.vla.metadata
-
-    def __getattr__(self, name: str) -> Any:  # tap widths, features: the VLA's own
-        return getattr(self.vla, name)
 
     def reset(self, *, instruction: str, seed: int) -> None:
         self.vla.reset(instruction=instruction, seed=seed)
@@ -120,6 +131,25 @@ def run(ckpt_path: Path, task_name: str, seed: int) -> tuple[list[dict[str, Any]
         loop.close()
         stack.close()
     return traced.rows, final
+
+
+def add_seed_args(p: argparse.ArgumentParser, default: tuple[int, int]) -> None:
+    """--seeds FIRST END and --workers, for the scripts that trace a range of seeds."""
+    p.add_argument("--seeds", type=int, nargs=2, default=default, metavar=("FIRST", "END"))
+    p.add_argument("--workers", type=int, default=1)
+
+
+def map_seeds(p: argparse.ArgumentParser, args: argparse.Namespace,
+              one: Callable[[tuple[Any, ...]], tuple[Any, ...]], *extra: Any) -> list[Any]:
+    """`one((checkpoint, seed, *extra))` for each seed of `--seeds` in `--workers` spawned
+    processes (each result starts with its seed), sorted by seed; bad ranges are refused."""
+    if not 0 <= args.seeds[0] < args.seeds[1]:
+        p.error(f"--seeds must be FIRST < END, both >= 0; got {args.seeds}")
+    if args.workers < 1:
+        p.error(f"--workers must be at least 1, got {args.workers}")
+    jobs = [(str(args.checkpoint), s, *extra) for s in range(*args.seeds)]
+    with mp.get_context("spawn").Pool(args.workers) as pool:
+        return sorted(pool.map(one, jobs), key=lambda t: t[0])
 
 
 def main() -> None:
