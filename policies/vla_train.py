@@ -77,8 +77,9 @@ class TrainConfig:
     flow_samples: int = 4
     aux_weight: float = 1.0  # auxiliary key-point loss (models with aux_points > 0)
     # Share of samples whose head sees only the key points and raw proprio (aux_in_context
-    # models). Off by default: z1's head, widened to take the points, acted the same on the
-    # true ones (bench/policy.py --oracle-points), so it had learned to ignore them.
+    # models), to make a head that ignored them (z1: the same on the true points) use them.
+    # Off by default: 0.5 on z1's resume lost the towel (0.45 -> 0.05) and the duck gained
+    # nothing, even on the true points (docs/policy_runs.md, "What the head does ...").
     context_dropout: float = 0.0
     # Decay of the weight average the checkpoint holds (0 = the last step's weights). With
     # the warm-up of `vla_ema` a run of a few thousand steps averages its last few hundred:
