@@ -29,20 +29,18 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from rich.progress import Progress
 
-from vlaconf.policies.base import Observation
+from vlaconf.policies.base import Observation, Policy
 from vlaconf.policies.builtin_vla import BuiltinVLA
 from vlaconf.policies.vla_checkpoint import VLACheckpoint, load
 from vlaconf.policies.vla_model import VLAConfig, VLAModel
 from vlaconf.policies.vla_targets import Normaliser
 from vlaconf.policies.vla_vocab import Vocab
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from vla_oracle import OraclePoints
 
 
 def random_checkpoint() -> VLACheckpoint:
@@ -88,6 +86,14 @@ class RunOptions:
     oracle_points: bool = False  # the head's key-point context from the sim's truth (vla_oracle)
 
 
+def _oracle() -> Any:
+    """bench/vla_oracle.py, imported only where `--oracle-points` asks for it."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import vla_oracle
+
+    return vla_oracle
+
+
 def describe(status: object, reason: str) -> str:
     """One line of a failed episode's final `TaskStatus` (floats rounded, mm-scale kept)."""
     parts = [f"reason={reason}"]
@@ -123,11 +129,10 @@ def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], opts
     if opts.execute_steps is not None:
         cfg = cfg.model_copy(update={"execute_steps": opts.execute_steps})
     stack = build_sim_stack(robot, task, cfg, realtime=False)
-    policy: BuiltinVLA | OraclePoints = BuiltinVLA(
-        ckpt, flow_steps=opts.flow_steps, threads=1, noise_scale=opts.noise_scale,
-        gripper_levels=opts.gripper_levels)
+    policy: Policy = BuiltinVLA(ckpt, flow_steps=opts.flow_steps, threads=1,
+                                noise_scale=opts.noise_scale, gripper_levels=opts.gripper_levels)
     if opts.oracle_points:
-        policy = OraclePoints(policy)
+        policy = _oracle().OraclePoints(policy)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
                        policy=policy, clock=stack.clock, env=stack.env, config=cfg)
     failed: list[Failure] = []
@@ -196,7 +201,7 @@ def main() -> None:
     ckpt = load(args.checkpoint) if args.checkpoint else random_checkpoint()
     if opts.oracle_points:  # its refusal before any episode starts
         try:
-            OraclePoints(BuiltinVLA(ckpt, threads=1))
+            _oracle().check(ckpt)
         except ValueError as exc:
             p.error(str(exc))
     p50, p99 = bench_infer(ckpt, args.flow_steps, args.iters)

@@ -17,6 +17,7 @@ from vla_trace import Wrapped  # bench/ is on sys.path wherever this module is i
 
 from vlaconf.policies.base import Observation, PolicyOutput
 from vlaconf.policies.builtin_vla import BuiltinVLA
+from vlaconf.policies.vla_checkpoint import VLACheckpoint
 from vlaconf.sim.key_points import environment_state
 
 
@@ -32,20 +33,28 @@ class _TrueHead(nn.Module):
         out: Tensor = self.head(xy)
         if self.truth is None:
             return out
-        truth = self.truth[:, : out.shape[1]].to(out.dtype)  # the model's aux_points of 4
+        # environment_state holds MAX_POINTS points; the head may have fewer (aux_points).
+        truth = self.truth[:, : out.shape[1]].to(out.dtype)
         return torch.where(torch.isnan(truth), out, truth)
 
 
+def check(ckpt: VLACheckpoint) -> None:
+    """Raise ValueError naming what `ckpt` lacks for `OraclePoints` (touches nothing)."""
+    if not ckpt.model.cfg.aux_in_context or ckpt.model.aux_head is None:
+        raise ValueError("--oracle-points needs a checkpoint whose head takes its key points "
+                         "(model.aux_in_context; see vlaconf-policy add-context)")
+    if ckpt.norm.env_mean is None:
+        raise ValueError("--oracle-points needs the checkpoint's key-point normaliser "
+                         "(norm.env_mean), which this one lacks")
+
+
 class OraclePoints(Wrapped):
-    """`vla` acting on the true key points (its model's auxiliary head is swapped in place)."""
+    """`vla` acting on the true key points. Its model's auxiliary head is swapped in place,
+    and the model is the checkpoint's own: give it a `BuiltinVLA` of a checkpoint used for
+    nothing else."""
 
     def __init__(self, vla: BuiltinVLA):
-        if not vla.cfg.aux_in_context or vla.model.aux_head is None:
-            raise ValueError("--oracle-points needs a checkpoint whose head takes its key points "
-                             "(model.aux_in_context; see vlaconf-policy add-context)")
-        if vla.ckpt.norm.env_mean is None:
-            raise ValueError("--oracle-points needs the checkpoint's key-point normaliser "
-                             "(norm.env_mean), which this one lacks")
+        check(vla.ckpt)
         self.vla = vla
         self.true_head = _TrueHead(vla.model.aux_head)
         vla.model.aux_head = self.true_head

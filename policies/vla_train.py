@@ -314,6 +314,8 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
     else:
         model = None
         provenance = {}
+    if not 0.0 <= cfg.context_dropout <= 1.0:
+        raise ValueError(f"context_dropout must be in [0, 1], got {cfg.context_dropout}")
     if cfg.context_dropout and not (model.cfg if model else cfg.model).aux_in_context:
         raise ValueError(f"--context-dropout {cfg.context_dropout} needs a model whose head takes "
                          "the key points (model.aux_in_context; vlaconf-policy add-context)")

@@ -17,7 +17,7 @@ from vlaconf.tests.policies.test_vla_context_dropout import CONTEXT
 from vlaconf.tests.policies.test_vla_policy import INSTRUCTION, observation, tiny_checkpoint
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-from vla_oracle import OraclePoints
+from vla_oracle import OraclePoints, check
 
 
 @pytest.fixture(autouse=True)
@@ -52,6 +52,12 @@ def test_a_head_without_the_points_is_refused() -> None:
     ck = _checkpoint(dataclasses.replace(CONTEXT, aux_in_context=False))
     with pytest.raises(ValueError, match="aux_in_context"):
         OraclePoints(BuiltinVLA(ck, threads=1))
+    with pytest.raises(ValueError, match="aux_in_context"):
+        check(ck)
+    good = _checkpoint()
+    head = good.model.aux_head
+    check(good)  # what bench/policy.py runs before the latency bench on the same checkpoint
+    assert good.model.aux_head is head
     ck = dataclasses.replace(_checkpoint(), norm=dataclasses.replace(tiny_checkpoint().norm,
                                                                      env_mean=None, env_std=None))
     with pytest.raises(ValueError, match="norm.env_mean"):

@@ -72,6 +72,9 @@ def test_dropout_is_refused_without_the_points_in_context(tmp_path: Path) -> Non
     with pytest.raises(ValueError, match="--context-dropout 0.5 needs .*aux_in_context"):
         train([tmp_path / "none"], tmp_path / "m.safetensors",
               TrainConfig(minutes=None, max_steps=1, context_dropout=0.5, model=TINY))
+    with pytest.raises(ValueError, match=r"context_dropout must be in \[0, 1\], got -0.1"):
+        train([tmp_path / "none"], tmp_path / "m.safetensors",
+              TrainConfig(minutes=None, max_steps=1, context_dropout=-0.1, model=CONTEXT))
 
 
 def test_the_cli_names_a_share_outside_0_1(tmp_path: Path, capsys: pytest.CaptureFixture[str]
