@@ -6,7 +6,8 @@ Runs seeds [a, b) of the standard suite through `bench/vla_trace.py`'s traced lo
 prints, per seed, the first close command with the TCP below `--below` (0.1 m, so not the
 knob, whose ball stands higher): the duck's true position, the TCP there, the TCP minus the
 duck [mm], the duck's key-point error at that close and at the first frame [mm], the TCP
-minus where the VLA's own estimate put the duck (what it aimed at), the width 5 inferences
+minus where the VLA's own estimate put the duck (what it aimed at), the hand's yaw error
+against the duck's narrow axis [deg] (`vla_trace.grasp_yaw_error`), the width 5 inferences
 later (about 0 on air), and the outcome. Then the least-squares slope of the grasp's x and
 y on the duck's: 1 is a grasp that follows the duck, 0 one that goes to the same place
 whatever the layout (the demos' mean), between the two a pull towards the mean.
@@ -38,7 +39,8 @@ def first_grasp(rows: list[dict[str, Any]], below: float) -> dict[str, Any] | No
             "err_mm": float(np.linalg.norm(r["err-duck"][:2])) * 1e3,
             "err0_mm": float(np.linalg.norm(rows[0]["err-duck"][:2])) * 1e3,
             "aim_mm": (tcp - duck - np.asarray(r["err-duck"])) * 1e3,
-            "width_mm": rows[min(i + 5, len(rows) - 1)]["width"] * 1e3}
+            "width_mm": rows[min(i + 5, len(rows) - 1)]["width"] * 1e3,
+            "yaw_deg": float(np.degrees(r["yaw-duck"]))}
 
 
 def _one(job: tuple[str, int, float]) -> tuple[int, dict[str, Any] | None, str]:
@@ -77,7 +79,8 @@ def main() -> None:
         print(f"seed={seed} step={m['step']} duck_xy=({d[0]:.3f},{d[1]:.3f}) "
               f"tcp_xy=({t[0]:.3f},{t[1]:.3f}) off_mm=({o[0]:+.0f},{o[1]:+.0f},{o[2]:+.0f}) "
               f"err_mm={m['err_mm']:.0f} err_first_frame_mm={m['err0_mm']:.0f} "
-              f"aim_mm=({a[0]:+.0f},{a[1]:+.0f}) width_after_mm={m['width_mm']:.1f} success={ok}")
+              f"aim_mm=({a[0]:+.0f},{a[1]:+.0f}) yaw_err_deg={m['yaw_deg']:+.0f} "
+              f"width_after_mm={m['width_mm']:.1f} success={ok}")
     if got:
         duck = np.array([m["duck"][:2] for m in got])
         tcp = np.array([m["tcp"][:2] for m in got])
@@ -85,6 +88,7 @@ def main() -> None:
         print(f"grasp_median_xy_off_mm={float(np.median(off)):.1f} "
               f"grasp_median_key_point_err_mm={float(np.median([m['err_mm'] for m in got])):.1f} "
               f"grasp_median_first_frame_err_mm={float(np.median([m['err0_mm'] for m in got])):.1f} "
+              f"grasp_median_abs_yaw_err_deg={float(np.median([abs(m['yaw_deg']) for m in got])):.1f} "
               f"grasp_slope_x={slope(duck[:, 0], tcp[:, 0]):.2f} "
               f"grasp_slope_y={slope(duck[:, 1], tcp[:, 1]):.2f} "
               f"grasp_on_duck={sum(m['width_mm'] > 2.0 for m in got)}/{len(got)}")

@@ -3,6 +3,7 @@
     python bench/policy.py [--checkpoint CKPT] [--episodes 50] [--seed 0] [--tasks T ...]
                            [--flow-steps 10] [--iters 200] [--no-episodes] [--workers 1]
                            [--noise-scale 0] [--execute-steps 8] [--oracle-points]
+                           [--points-only]
 
 Prints `policy_infer_p50_ms=`, `policy_infer_p99_ms=` (one `infer` call: 1280x720 frame
 resize, trunk once, `--flow-steps` Euler steps, de-normalisation; batch 1, one torch
@@ -17,7 +18,9 @@ Each failed seed is printed as a comment with the task's final judged state (`Ta
 e.g. the duck's lid angle and position, the towel's mirror and corner distances), so a
 rate of 0 says which stage the policy did not reach.
 `--oracle-points` is a diagnostic, never a result: the flow head's key-point context is the
-simulator's truth instead of the VLA's estimate (`bench/vla_oracle.py`).
+simulator's truth instead of the VLA's estimate (`bench/vla_oracle.py`); so is
+`--points-only`, which zeroes the head's learned context and leaves it the key points and
+the raw proprio (what `--context-dropout` trains it on, on a share of samples).
 """
 
 from __future__ import annotations
@@ -84,10 +87,11 @@ class RunOptions:
     execute_steps: int | None = None  # chunk rows per inference; None = the loop config's
     gripper_levels: tuple[float, ...] | None = None  # nearest closure sent; None = > 0.5
     oracle_points: bool = False  # the head's key-point context from the sim's truth (vla_oracle)
+    points_only: bool = False  # the head's learned context zeroed (vla_oracle.PointsOnly)
 
 
 def _oracle() -> Any:
-    """bench/vla_oracle.py, imported only where `--oracle-points` asks for it."""
+    """bench/vla_oracle.py, imported only where `--oracle-points` or `--points-only` asks."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import vla_oracle
 
@@ -133,6 +137,8 @@ def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], opts
                                 noise_scale=opts.noise_scale, gripper_levels=opts.gripper_levels)
     if opts.oracle_points:
         policy = _oracle().OraclePoints(policy)
+    if opts.points_only:
+        policy = _oracle().PointsOnly(policy)
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
                        policy=policy, clock=stack.clock, env=stack.env, config=cfg)
     failed: list[Failure] = []
@@ -190,16 +196,20 @@ def main() -> None:
     p.add_argument("--oracle-points", action="store_true",
                    help="diagnostic: the head's key-point context is the simulator's truth "
                         "(bench/vla_oracle.py; needs an aux_in_context checkpoint)")
+    p.add_argument("--points-only", action="store_true",
+                   help="diagnostic: the head's learned context is zeroed, leaving its key "
+                        "points and raw proprio (as --context-dropout trains it)")
     args = p.parse_args()
     opts = RunOptions(flow_steps=args.flow_steps, noise_scale=args.noise_scale,
                       execute_steps=args.execute_steps,
                       gripper_levels=None if args.gripper_levels is None
-                      else tuple(args.gripper_levels), oracle_points=args.oracle_points)
+                      else tuple(args.gripper_levels), oracle_points=args.oracle_points,
+                      points_only=args.points_only)
     if opts.gripper_levels is not None:  # the policy's own check, before any episode starts
         BuiltinVLA(random_checkpoint(), gripper_levels=opts.gripper_levels)
     torch.set_num_threads(1)
     ckpt = load(args.checkpoint) if args.checkpoint else random_checkpoint()
-    if opts.oracle_points:  # its refusal before any episode starts
+    if opts.oracle_points or opts.points_only:  # the refusal before any episode starts
         try:
             _oracle().check(ckpt)
         except ValueError as exc:

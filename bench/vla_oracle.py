@@ -66,3 +66,28 @@ class OraclePoints(Wrapped):
         env = self.vla.ckpt.norm.norm_env(environment_state(obs.sim_state))
         self.true_head.truth = torch.from_numpy(env)[None]
         return self.vla.infer(obs)
+
+
+class PointsOnly(Wrapped):
+    """`vla` whose flow head sees only its key-point context and the raw proprio: the learned
+    features (pooled visual tokens, proprio token, keypoint projection) are zeroed at every
+    inference, as `--context-dropout` zeroes them on a share of training samples. With
+    `OraclePoints` inside it, it asks whether the head can grasp from the true points alone.
+    Patches the model's `velocity` in place: give it a `BuiltinVLA` used for nothing else."""
+
+    def __init__(self, vla: BuiltinVLA | OraclePoints):
+        check(vla.ckpt)
+        self.vla = vla  # type: ignore[assignment]  # an OraclePoints delegates the same way
+        model = vla.model
+        inner = model.velocity
+
+        def velocity(x_t: Tensor, t: Tensor, context: Tensor) -> Tensor:
+            return inner(x_t, t, model.drop_learned_context(context, 1.0))
+
+        model.velocity = velocity  # type: ignore[method-assign]
+
+    def reset(self, *, instruction: str, seed: int) -> None:
+        self.vla.reset(instruction=instruction, seed=seed)
+
+    def infer(self, obs: Observation) -> PolicyOutput:
+        return self.vla.infer(obs)

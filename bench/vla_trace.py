@@ -89,7 +89,7 @@ class Traced(Wrapped):
             dev_rad, dev_m, _ = chunk_deviation(out.actions[:n], ref[:n], self.kinematics)
         except Exception as exc:  # an expert that cannot plan from here: name the error
             phase = f"({type(exc).__name__})"
-        tcp, _ = self.world.tcp_pose()
+        tcp, rot = self.world.tcp_pose()
         row: dict[str, Any] = {
             "step": obs.step, "tcp": np.round(tcp, 3).tolist(),
             "width": round(float(obs.gripper_width), 4), "command": round(float(obs.gripper_command), 2),
@@ -100,7 +100,18 @@ class Traced(Wrapped):
             row[f"tcp-{name}"] = np.round(tcp - truth[j], 3).tolist()
             if pred is not None:
                 row[f"err-{name}"] = np.round(pred[j] - truth[j], 3).tolist()
+        if "duck_rot" in obs.sim_state:
+            row["yaw-duck"] = round(grasp_yaw_error(rot, obs.sim_state["duck_rot"]), 3)
         return row
+
+
+def grasp_yaw_error(tcp_rot: np.ndarray, duck_rot: np.ndarray) -> float:
+    """The hand's closing axis (the TCP's y, world frame) minus the duck's narrow axis (its
+    body y, across the 44 mm) about world z [rad], modulo a half turn into [-pi/2, pi/2):
+    what the scripted expert aligns to within 0.06 rad before it descends."""
+    hand, duck = np.asarray(tcp_rot).reshape(3, 3)[:, 1], np.asarray(duck_rot).reshape(3, 3)[:, 1]
+    a = float(np.arctan2(hand[1], hand[0]) - np.arctan2(duck[1], duck[0]))
+    return (a + np.pi / 2) % np.pi - np.pi / 2
 
 
 def run(ckpt_path: Path, task_name: str, seed: int) -> tuple[list[dict[str, Any]], str]:

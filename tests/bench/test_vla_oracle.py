@@ -17,7 +17,7 @@ from vlaconf.tests.policies.test_vla_context_dropout import CONTEXT
 from vlaconf.tests.policies.test_vla_policy import INSTRUCTION, observation, tiny_checkpoint
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-from vla_oracle import OraclePoints, check
+from vla_oracle import OraclePoints, PointsOnly, check
 
 
 @pytest.fixture(autouse=True)
@@ -62,3 +62,28 @@ def test_a_head_without_the_points_is_refused() -> None:
                                                                      env_mean=None, env_std=None))
     with pytest.raises(ValueError, match="norm.env_mean"):
         OraclePoints(BuiltinVLA(ck, threads=1))
+
+
+def test_points_only_zeroes_the_learned_context_and_keeps_the_points_and_proprio() -> None:
+    vla = BuiltinVLA(_checkpoint(), flow_steps=2, threads=1)
+    model = vla.model
+    seen: list[torch.Tensor] = []
+    inner = model.velocity
+
+    def spy(x_t: torch.Tensor, t: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        seen.append(context.clone())
+        return inner(x_t, t, context)
+
+    model.velocity = spy  # type: ignore[method-assign]
+    policy = PointsOnly(OraclePoints(vla))
+    policy.reset(instruction=INSTRUCTION, seed=0)
+    obs = dataclasses.replace(observation(), sim_state={"cup_pos": np.array([0.6, -0.1, 0.02])})
+    assert policy.infer(obs).actions.shape == (16, 8)
+    kept = 3 * CONTEXT.aux_points + CONTEXT.state_dim
+    learned = model.context_dim - kept
+    assert seen and all(float(c[:, :learned].abs().max()) == 0.0 for c in seen)
+    assert all(float(c[:, learned:].abs().max()) > 0.0 for c in seen)
+    torch.testing.assert_close(seen[0][0, learned: learned + 3], torch.tensor([1.0, -0.4, -0.16]))
+    with pytest.raises(ValueError, match="aux_in_context"):
+        PointsOnly(BuiltinVLA(_checkpoint(dataclasses.replace(CONTEXT, aux_in_context=False)),
+                              threads=1))
