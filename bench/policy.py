@@ -88,6 +88,7 @@ class RunOptions:
     gripper_levels: tuple[float, ...] | None = None  # nearest closure sent; None = > 0.5
     oracle_points: bool = False  # the head's key-point context from the sim's truth (vla_oracle)
     points_only: bool = False  # the head's learned context zeroed (vla_oracle.PointsOnly)
+    ensemble: float | None = None  # temporal ensembling's decay (vla_ensemble); None = off
 
 
 def _oracle() -> Any:
@@ -139,6 +140,11 @@ def run_seeds(ckpt: VLACheckpoint | Path, task_name: str, seeds: list[int], opts
         policy = _oracle().OraclePoints(policy)
     if opts.points_only:
         policy = _oracle().PointsOnly(policy)
+    if opts.ensemble is not None:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from vla_ensemble import Ensembled
+
+        policy = Ensembled(policy, opts.ensemble)  # type: ignore[arg-type]
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
                        policy=policy, clock=stack.clock, env=stack.env, config=cfg)
     failed: list[Failure] = []
@@ -199,12 +205,18 @@ def main() -> None:
     p.add_argument("--points-only", action="store_true",
                    help="diagnostic: the head's learned context is zeroed, leaving its key "
                         "points and raw proprio (as --context-dropout trains it)")
+    p.add_argument("--ensemble", type=float, default=None, metavar="DECAY",
+                   help="diagnostic: temporal ensembling of the chunks' joint targets, weights "
+                        "exp(-DECAY k), oldest k = 0 (bench/vla_ensemble.py); with a short "
+                        "--execute-steps")
     args = p.parse_args()
+    if args.ensemble is not None and args.ensemble < 0:
+        p.error(f"--ensemble must be >= 0, got {args.ensemble}")
     opts = RunOptions(flow_steps=args.flow_steps, noise_scale=args.noise_scale,
                       execute_steps=args.execute_steps,
                       gripper_levels=None if args.gripper_levels is None
                       else tuple(args.gripper_levels), oracle_points=args.oracle_points,
-                      points_only=args.points_only)
+                      points_only=args.points_only, ensemble=args.ensemble)
     if opts.gripper_levels is not None:  # the policy's own check, before any episode starts
         BuiltinVLA(random_checkpoint(), gripper_levels=opts.gripper_levels)
     torch.set_num_threads(1)

@@ -29,7 +29,7 @@ import torch
 from .vla_checkpoint import VLACheckpointError, load, raw_checkpoint
 from .vla_data import DemoFormatError
 from .vla_layouts import Layouts, render_layouts
-from .vla_model import VLAConfig
+from .vla_model import LEARNED_PARTS, VLAConfig
 from .vla_train import TrainConfig, train
 
 
@@ -74,6 +74,9 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--context-dropout", type=float, default=None, metavar="P",
                    help="share of samples whose head sees only the key points and raw proprio "
                         "(aux_in_context models; docs/policy.md)")
+    t.add_argument("--context-keep", nargs="+", default=[], choices=LEARNED_PARTS,
+                   help="learned parts --context-dropout leaves in place (proprio: the proprio "
+                        "token, the trunk's summary of the scene)")
     t.add_argument("--flow-samples", type=int, default=None,
                    help="flow-matching draws per sample and trunk pass")
     t.add_argument("--attention", choices=("math", "default"), default=None,
@@ -111,6 +114,12 @@ def _parser() -> argparse.ArgumentParser:
     lay.add_argument("--articulated-share", type=float, default=0.0,
                      help="share of layouts in an articulated state a reset never draws "
                           "(the duck's lid open at a random angle; 0: as reset)")
+    lay.add_argument("--near-share", type=float, default=0.0,
+                     help="share of layouts with the hand hovering near one of the task's key "
+                          "points (within 9 cm, 2-15 cm above it) instead of anywhere")
+    lay.add_argument("--near-points", nargs="+", default=[],
+                     help="the key points to hover near (sim/key_points.py names, e.g. duck); "
+                          "default all of the task's")
     lay.add_argument("--out", type=Path, required=True, help="output file (.npz)")
     i = sub.add_parser("info", help="print a checkpoint's header")
     i.add_argument("checkpoint", type=Path)
@@ -158,10 +167,13 @@ def _layouts(args: argparse.Namespace) -> int:
         raise ValueError(f"--count must be >= 1, got {args.count}")
     if args.size not in (64, 128):
         raise ValueError(f"--size must be a model input size (64 or 128), got {args.size}")
-    if not 0.0 <= args.articulated_share <= 1.0:
-        raise ValueError(f"--articulated-share must be in [0, 1], got {args.articulated_share}")
+    for flag, share in (("--articulated-share", args.articulated_share),
+                        ("--near-share", args.near_share)):
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"{flag} must be in [0, 1], got {share}")
     seeds = list(range(args.seed, args.seed + args.count))
-    lay = Layouts.concat([render_layouts(t, seeds, args.size, articulated_share=args.articulated_share)
+    lay = Layouts.concat([render_layouts(t, seeds, args.size, articulated_share=args.articulated_share,
+                                         near_share=args.near_share, near_points=args.near_points)
                           for t in args.tasks])
     lay.save(args.out)
     print(f"layouts={len(lay)} tasks={','.join(args.tasks)} size={args.size} out={args.out}")
@@ -212,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
             if not 0.0 <= args.context_dropout <= 1.0:
                 raise ValueError(f"--context-dropout must be in [0, 1], got {args.context_dropout}")
             cfg = replace(cfg, context_dropout=args.context_dropout)
+        if args.context_keep:
+            cfg = replace(cfg, context_keep=tuple(args.context_keep))
         if args.attention is not None:
             cfg = replace(cfg, attention=args.attention)
         if args.layouts:

@@ -34,7 +34,7 @@ import numpy as np
 import numpy.typing as npt
 from rich.progress import Progress
 
-from vlaconf.sim.key_points import SIZE, environment_state
+from vlaconf.sim.key_points import POINT_NAMES, SIZE, environment_state
 
 # Where the random TCP goes [m] (world frame): the tasks' reach, from just above the table
 # to above the objects, as the demos' arm poses span it.
@@ -43,6 +43,13 @@ TCP_HIGH = np.array([0.72, 0.32, 0.45])
 YAW_RANGE = 0.9  # [rad] hand yaw about world z either side of home's
 _POSE_SALT = 0x1A70  # the pose stream is seeded apart from the task's own randomisation
 _VARIANT_SALT = 0x1A71  # so is the articulated variant: share 0 renders what it did before
+_NEAR_SALT = 0x1A72  # and the hover near a key point: share 0 renders what it did before
+# The hover [m]: the TCP within this xy radius of a key point, this far above it. A grasp's
+# approach ends 10 cm above its point (the experts' approach_height) and the built-in VLA's
+# missed duck grasps closed 2-9 cm off it (bench/duck_grasp.py), where its estimate of the
+# duck ran 3-5 cm off against 1-1.5 cm with the hand away (docs/policy_runs.md).
+NEAR_RADIUS = 0.09
+NEAR_HEIGHT = (0.02, 0.15)
 
 
 class LayoutsError(ValueError):
@@ -104,13 +111,26 @@ class Layouts:
                    seeds=np.concatenate([p.seeds for p in parts]))
 
 
+def _near(points: npt.NDArray[np.float32], which: Sequence[int],
+          rng: np.random.Generator) -> npt.NDArray[np.float64]:
+    """A TCP position [m] hovering near one of `points` ((SIZE,) key points) chosen among
+    the indices `which`: uniform in a disc of NEAR_RADIUS about it, NEAR_HEIGHT above it."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    p = pts[which[int(rng.integers(len(which)))]]
+    r, a = NEAR_RADIUS * np.sqrt(rng.random()), rng.uniform(-np.pi, np.pi)
+    offset = np.array([r * np.cos(a), r * np.sin(a), rng.uniform(*NEAR_HEIGHT)])
+    return np.asarray(p + offset, np.float64)
+
+
 def _random_pose(ik: object, rest: npt.NDArray[np.float64], down: npt.NDArray[np.float64],
-                 rng: np.random.Generator) -> npt.NDArray[np.float64]:
-    """Joints [rad] for a random hand-down TCP over the table; `rest` where IK fails."""
+                 rng: np.random.Generator,
+                 pos: npt.NDArray[np.float64] | None = None) -> npt.NDArray[np.float64]:
+    """Joints [rad] for a hand-down TCP at `pos` (default: random over the table) with a
+    random yaw; `rest` where IK fails."""
     from vlaconf.policies.ik import IKError, PoseIK
 
     assert isinstance(ik, PoseIK)
-    pos = rng.uniform(TCP_LOW, TCP_HIGH)
+    pos = rng.uniform(TCP_LOW, TCP_HIGH) if pos is None else pos
     yaw = rng.uniform(-YAW_RANGE, YAW_RANGE)
     c, s = np.cos(yaw), np.sin(yaw)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ down
@@ -121,12 +141,16 @@ def _random_pose(ik: object, rest: npt.NDArray[np.float64], down: npt.NDArray[np
 
 
 def render_layouts(task_name: str, seeds: Sequence[int], size: int, *,
-                   articulated_share: float = 0.0, progress: bool = True) -> Layouts:
+                   articulated_share: float = 0.0, near_share: float = 0.0,
+                   near_points: Sequence[str] = (), progress: bool = True) -> Layouts:
     """One frame (`size` px square) and the key points of each seed's layout of `task_name`
     (about 0.15 s a layout on one core here); a seeded `articulated_share` of them in the
-    task's `layout_variant` (the same seeds and share draw the same layouts)."""
-    if not 0.0 <= articulated_share <= 1.0:
-        raise LayoutsError(f"articulated share must be in [0, 1], got {articulated_share}")
+    task's `layout_variant`, and a seeded `near_share` with the hand hovering near one of the
+    task's key points (`_near`; among `near_points`, default all of them) instead of anywhere
+    over the table (the same seeds and shares draw the same layouts)."""
+    for name, share in (("articulated", articulated_share), ("near", near_share)):
+        if not 0.0 <= share <= 1.0:
+            raise LayoutsError(f"{name} share must be in [0, 1], got {share}")
     from vlaconf.drivers.description import load_robot
     from vlaconf.drivers.mujoco_camera import MujocoCamera
     from vlaconf.policies.ik import PoseIK
@@ -136,6 +160,12 @@ def render_layouts(task_name: str, seeds: Sequence[int], size: int, *,
     from vlaconf.sim.world import SimWorld
 
     robot, task = load_robot("fr3"), load_task(task_name)
+    names = POINT_NAMES.get(task.name, ())
+    unknown = sorted(set(near_points) - set(names))
+    if unknown:
+        raise LayoutsError(f"near points {unknown} are not key points of {task.name} "
+                           f"(it has {list(names)})")
+    which = [names.index(n) for n in near_points] or list(range(len(names)))
     scene = task.cameras.scene
     if not scene.enabled:
         raise LayoutsError(f"task {task.name!r} has no scene camera to render layouts with")
@@ -150,7 +180,7 @@ def render_layouts(task_name: str, seeds: Sequence[int], size: int, *,
         with Progress(disable=not progress) as bar:
             job = bar.add_task(f"layouts {task.name}", total=len(seeds))
             for i, seed in enumerate(seeds):
-                q = _random_pose(ik, robot.home, down, np.random.default_rng([int(seed), _POSE_SALT]))
+                q = _pose(world, ik, robot.home, down, int(seed), near_share, which)
                 world.reset(int(seed), start_pose=q)  # the layout an episode of this seed has
                 variant = np.random.default_rng([int(seed), _VARIANT_SALT])
                 if variant.random() < articulated_share:
@@ -164,6 +194,19 @@ def render_layouts(task_name: str, seeds: Sequence[int], size: int, *,
         cam.stop()
     return Layouts(frames=frames, env=env, tasks=np.full(len(seeds), task.name),
                    seeds=np.asarray(seeds, np.int64))
+
+
+def _pose(world: Any, ik: object, rest: npt.NDArray[np.float64], down: npt.NDArray[np.float64],
+          seed: int, near_share: float, which: Sequence[int]) -> npt.NDArray[np.float64]:
+    """The arm's joints for `seed`'s layout: near a key point on a seeded `near_share` (read
+    from a first reset of the same seed: the reset's layout does not depend on the arm)."""
+    rng = np.random.default_rng([seed, _POSE_SALT])
+    near = np.random.default_rng([seed, _NEAR_SALT])
+    if near.random() >= near_share:
+        return _random_pose(ik, rest, down, rng)
+    world.reset(seed)
+    points = environment_state(world.privileged_state())
+    return _random_pose(ik, rest, down, rng, _near(points, which, near))
 
 
 class LayoutBatcher:

@@ -32,6 +32,8 @@ from torch import Tensor, nn
 STATE_DIM = 8  # joint_delta action space: q1..q7, gripper width
 ACTION_DIM = 8
 ACTION_SPACES = ("joint_delta", "tcp_delta")
+# The head context's learned parts, d_model wide each, in `VLAModel.trunk`'s order.
+LEARNED_PARTS = ("visual", "proprio", "keypoints")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -365,21 +367,31 @@ class VLAModel(nn.Module):
             p.requires_grad for m in self.keypoint_path() for p in m.parameters())
 
     def drop_learned_context(self, context: Tensor, p: float,
-                             generator: torch.Generator | None = None) -> Tensor:
+                             generator: torch.Generator | None = None,
+                             keep: tuple[str, ...] = ()) -> Tensor:
         """context (B, C) with the learned features (pooled visual tokens, proprio token,
         keypoint projection) zeroed on a random share `p` of the rows, leaving the predicted
         key points and the raw proprio of `aux_in_context`: modality dropout, so the head
-        must also act from the points and cannot lean on the learned features alone."""
+        must also act from the points and cannot lean on the learned features alone.
+        `keep` names learned parts left in place (of LEARNED_PARTS: "visual", "proprio",
+        "keypoints"), e.g. the proprio token, the trunk's summary of the task's stage."""
         if not self.cfg.aux_in_context:
             raise ValueError("context dropout needs model.aux_in_context (the key points and "
                              "proprio the head keeps); see vlaconf-policy add-context")
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"context dropout must be in [0, 1], got {p}")
+        unknown = sorted(set(keep) - set(LEARNED_PARTS))
+        if unknown:
+            raise ValueError(f"context dropout keeps {unknown}: not learned parts {LEARNED_PARTS}")
         learned = self.context_dim - 3 * self.cfg.aux_points - self.cfg.state_dim
         drop = torch.rand(context.shape[0], generator=generator, device=context.device) < p
-        keep = torch.ones_like(context)
-        keep[drop, :learned] = 0.0
-        return context * keep
+        mask = torch.ones_like(context)
+        mask[drop, :learned] = 0.0
+        d = self.cfg.d_model
+        for name in keep:  # the parts' order in `trunk`'s context
+            i = LEARNED_PARTS.index(name)
+            mask[:, i * d: (i + 1) * d] = 1.0
+        return context * mask
 
     def velocity(self, x_t: Tensor, t: Tensor, context: Tensor) -> Tensor:
         """x_t (B, H, A) noisy normalised chunk; t (B,) in [0, 1]; context (B, C) -> (B, H, A)."""
@@ -392,19 +404,21 @@ class VLAModel(nn.Module):
     def loss(self, image: Tensor, words: Tensor, word_mask: Tensor, state: Tensor,
              actions: Tensor, action_valid: Tensor, generator: torch.Generator | None = None,
              *, flow_samples: int = 1, env: Tensor | None = None, aux_weight: float = 1.0,
-             context_dropout: float = 0.0) -> Tensor:
+             context_dropout: float = 0.0, context_keep: tuple[str, ...] = ()) -> Tensor:
         """Flow-matching MSE (+ the auxiliary key-point loss). actions (B, H, A) normalised;
         action_valid (B, H) bool marks rows inside the episode (padding rows past the end
         are down-weighted, not dropped: they repeat the last action, i.e. 'stay').
         flow_samples: (noise, t) draws per sample on one trunk pass (the head is cheap, the
         trunk is not). env (B, 3 * aux_points) normalised key points, NaN where absent.
         context_dropout: the share of samples whose head sees only the key points and the
-        raw proprio (`drop_learned_context`); 0 draws nothing, so the loss is as before."""
+        raw proprio (`drop_learned_context`; `context_keep` the learned parts it leaves); 0
+        draws nothing, so the loss is as before."""
         out = self.trunk(image, words, word_mask, state)
         n = max(1, flow_samples)
         context = out.context
         if context_dropout > 0:
-            context = self.drop_learned_context(context, context_dropout, generator)
+            context = self.drop_learned_context(context, context_dropout, generator,
+                                                context_keep)
         ctx = context.repeat(n, 1)
         target = actions.repeat(n, 1, 1)
         b = target.shape[0]

@@ -27,7 +27,7 @@ from .vla_data import SCENE_KEY, DemoSet, load_demos
 from .vla_ema import WeightAverage
 from .vla_kinematics import TcpKinematics
 from .vla_layouts import LayoutBatcher, Layouts
-from .vla_model import VLAConfig, VLAModel, key_point_loss
+from .vla_model import LEARNED_PARTS, VLAConfig, VLAModel, key_point_loss
 from .vla_targets import Batcher, ChunkSpace, Normaliser
 from .vla_vocab import Vocab
 
@@ -81,6 +81,10 @@ class TrainConfig:
     # Off by default: 0.5 on z1's resume lost the towel (0.45 -> 0.05) and the duck gained
     # nothing, even on the true points (docs/policy_runs.md, "What the head does ...").
     context_dropout: float = 0.0
+    # Learned parts the dropout leaves in place (vla_model.LEARNED_PARTS). "proprio" keeps
+    # the proprio token, the trunk's summary of the scene: with nothing kept a head trained
+    # half on the points alone could not open the lid from the true points (0/20).
+    context_keep: tuple[str, ...] = ()
     # Decay of the weight average the checkpoint holds (0 = the last step's weights). With
     # the warm-up of `vla_ema` a run of a few thousand steps averages its last few hundred:
     # the 60-minute runs on two cores are 3-6 k steps of batch 64.
@@ -292,7 +296,7 @@ def _step_loss(model: VLAModel, b: dict[str, torch.Tensor], cfg: TrainConfig,
         loss = model.loss(b["image"], b["words"], b["word_mask"], b["state"], b["actions"],
                           b["action_valid"], generator=gen, flow_samples=cfg.flow_samples,
                           env=None if frozen else b.get("env"), aux_weight=cfg.aux_weight,
-                          context_dropout=cfg.context_dropout)
+                          context_dropout=cfg.context_dropout, context_keep=cfg.context_keep)
     if layouts is not None and not frozen:
         img, env = layouts.batch(rng, cfg.layout_batch)
         loss = loss + cfg.layout_weight * key_point_loss(model.locate(img), env)
@@ -316,6 +320,11 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
         provenance = {}
     if not 0.0 <= cfg.context_dropout <= 1.0:
         raise ValueError(f"context_dropout must be in [0, 1], got {cfg.context_dropout}")
+    unknown = sorted(set(cfg.context_keep) - set(LEARNED_PARTS))
+    if unknown:
+        raise ValueError(f"context_keep {unknown}: not learned parts {list(LEARNED_PARTS)}")
+    if cfg.context_keep and not cfg.context_dropout:
+        raise ValueError("context_keep names what --context-dropout leaves; it needs a dropout > 0")
     if cfg.context_dropout and not (model.cfg if model else cfg.model).aux_in_context:
         raise ValueError(f"--context-dropout {cfg.context_dropout} needs a model whose head takes "
                          "the key points (model.aux_in_context; vlaconf-policy add-context)")
@@ -355,6 +364,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "batch": cfg.batch, "lr": cfg.lr, "bf16": cfg.bf16,
                        "flow_samples": cfg.flow_samples, "aux_weight": cfg.aux_weight,
                        "context_dropout": cfg.context_dropout,
+                       "context_keep": list(cfg.context_keep),
                        "attention": cfg.attention, "task_balance": sampler.balanced,
                        "layouts": [str(p) for p in cfg.layouts],
                        "layout_frames": 0 if layouts is None else len(layouts.frames),

@@ -84,3 +84,27 @@ def test_the_cli_names_a_share_outside_0_1(tmp_path: Path, capsys: pytest.Captur
     rc = main(["train", "--demos", str(tmp_path), "--out", str(tmp_path / "m.safetensors"),
                "--context-dropout", "1.5"])
     assert rc == 2 and "--context-dropout must be in [0, 1], got 1.5" in capsys.readouterr().err
+
+
+def test_a_kept_part_stays_on_a_dropped_sample() -> None:
+    torch.manual_seed(0)
+    m = VLAModel(CONTEXT)
+    ctx = m.trunk(**_inputs(6, CONTEXT)).context
+    d = CONTEXT.d_model
+    out = m.drop_learned_context(ctx, 1.0, keep=("proprio",))
+    assert torch.count_nonzero(out[:, :d]) == 0  # the pooled visual tokens
+    torch.testing.assert_close(out[:, d: 2 * d], ctx[:, d: 2 * d])  # the proprio token
+    assert torch.count_nonzero(out[:, 2 * d: 3 * d]) == 0  # the keypoint projection
+    torch.testing.assert_close(out[:, 3 * d:], ctx[:, 3 * d:])  # the points and raw proprio
+    with pytest.raises(ValueError, match=r"keeps \['hands'\]: not learned parts"):
+        m.drop_learned_context(ctx, 1.0, keep=("hands",))
+
+
+def test_keep_without_a_dropout_or_a_part_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="needs a dropout > 0"):
+        train([tmp_path / "none"], tmp_path / "m.safetensors",
+              TrainConfig(minutes=None, max_steps=1, context_keep=("proprio",), model=CONTEXT))
+    with pytest.raises(ValueError, match=r"context_keep \['pot'\]: not learned parts"):
+        train([tmp_path / "none"], tmp_path / "m.safetensors",
+              TrainConfig(minutes=None, max_steps=1, context_dropout=0.5, context_keep=("pot",),
+                          model=CONTEXT))

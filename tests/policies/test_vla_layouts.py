@@ -92,3 +92,32 @@ def test_articulated_share_changes_nothing_for_the_cup(cup_layouts: Layouts) -> 
     same = render_layouts("cup_on_table", [5, 6, 5], 64, articulated_share=1.0, progress=False)
     np.testing.assert_array_equal(same.frames, cup_layouts.frames)
     np.testing.assert_array_equal(same.env, cup_layouts.env)
+
+
+def test_near_share_hovers_the_hand_over_a_key_point_and_keeps_the_layout(
+        cup_layouts: Layouts) -> None:
+    from vlaconf.drivers.description import load_robot
+    from vlaconf.policies.ik import PoseIK
+    from vlaconf.policies.vla_layouts import NEAR_HEIGHT, NEAR_RADIUS, _pose
+    from vlaconf.sim.task_config import load_task
+    from vlaconf.sim.world import SimWorld
+
+    near = render_layouts("cup_on_table", [5, 6, 5], 64, near_share=1.0, progress=False)
+    np.testing.assert_array_equal(near.env, cup_layouts.env)  # the arm does not move the cup
+    assert not np.array_equal(near.frames[1], cup_layouts.frames[1])  # the hand does move
+    np.testing.assert_array_equal(near.frames[0], near.frames[2])  # seeded: it replays
+    same = render_layouts("cup_on_table", [5, 6], 64, near_share=0.0, progress=False)
+    np.testing.assert_array_equal(same.frames, cup_layouts.frames[:2])  # share 0: as before
+    robot = load_robot("fr3")
+    world = SimWorld(robot.sim_asset(), load_task("cup_on_table"))
+    ik = PoseIK(robot.build_pinocchio(), robot.tcp_frame, rest=robot.home)
+    down = ik.fk(robot.home)[1]
+    for seed, env in zip([5, 6], near.env[:2], strict=True):
+        tcp = ik.fk(_pose(world, ik, robot.home, down, seed, 1.0, [0]))[0]
+        assert np.linalg.norm(tcp[:2] - env[:2]) < NEAR_RADIUS + 1e-3
+        assert NEAR_HEIGHT[0] - 1e-3 < tcp[2] - env[2] < NEAR_HEIGHT[1] + 1e-3
+    with pytest.raises(LayoutsError, match="near share must be in"):
+        render_layouts("cup_on_table", [5], 64, near_share=1.5, progress=False)
+    with pytest.raises(LayoutsError, match=r"near points \['duck'\] are not key points of cup"):
+        render_layouts("cup_on_table", [5], 64, near_share=1.0, near_points=["duck"],
+                       progress=False)
