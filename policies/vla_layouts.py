@@ -45,9 +45,10 @@ _POSE_SALT = 0x1A70  # the pose stream is seeded apart from the task's own rando
 _VARIANT_SALT = 0x1A71  # so is the articulated variant: share 0 renders what it did before
 _NEAR_SALT = 0x1A72  # and the hover near a key point: share 0 renders what it did before
 # The hover [m]: the TCP within this xy radius of a key point, this far above it. A grasp's
-# approach ends 10 cm above its point (the experts' approach_height) and the built-in VLA's
-# missed duck grasps closed 2-9 cm off it (bench/duck_grasp.py), where its estimate of the
-# duck ran 3-5 cm off against 1-1.5 cm with the hand away (docs/policy_runs.md).
+# approach ends 10 cm above its point (the experts' approach_height) and the built-in
+# VLA's missed duck grasps closed 3-24 cm off it, most within 10 (bench/duck_grasp.py),
+# where its estimate of the duck ran 3-5 cm off against 1-1.5 cm with the hand away
+# (docs/policy_runs.md, "The duck's grasp").
 NEAR_RADIUS = 0.09
 NEAR_HEIGHT = (0.02, 0.15)
 
