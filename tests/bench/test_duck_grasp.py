@@ -31,6 +31,11 @@ def test_the_knob_close_above_is_skipped_and_the_low_one_measured() -> None:
     assert m["err_mm"] == 10.0 and m["width_mm"] == 30.0
     assert abs(m["yaw_deg"] - np.degrees(-0.5)) < 1e-9
     assert first_grasp(rows[:4], below=0.1) is None
+    for r in rows:
+        r["tcp-knob"], r["err-knob"] = (np.asarray(r["tcp"]) - [0.5, -0.21, 0.13]).tolist(), [0.0] * 3
+    knob = first_grasp(rows, below=0.1, point="knob")
+    assert knob is not None and knob["step"] == 5 and np.isnan(knob["yaw_deg"])
+    np.testing.assert_allclose(knob["off_mm"], [0.0, 10.0, 10.0], atol=1e-6)
 
 
 def test_slope_is_one_for_a_grasp_that_follows_and_zero_for_one_that_does_not() -> None:
