@@ -223,7 +223,7 @@ def main() -> None:
     ckpt = load(args.checkpoint) if args.checkpoint else random_checkpoint()
     if opts.oracle_points or opts.points_only:  # the refusal before any episode starts
         try:
-            _oracle().check(ckpt)
+            _oracle().check(ckpt, "--oracle-points" if opts.oracle_points else "--points-only")
         except ValueError as exc:
             p.error(str(exc))
     p50, p99 = bench_infer(ckpt, args.flow_steps, args.iters)

@@ -38,13 +38,13 @@ class _TrueHead(nn.Module):
         return torch.where(torch.isnan(truth), out, truth)
 
 
-def check(ckpt: VLACheckpoint) -> None:
-    """Raise ValueError naming what `ckpt` lacks for `OraclePoints` (touches nothing)."""
+def check(ckpt: VLACheckpoint, flag: str = "--oracle-points") -> None:
+    """Raise ValueError naming what `ckpt` lacks for `flag`'s wrapper (touches nothing)."""
     if not ckpt.model.cfg.aux_in_context or ckpt.model.aux_head is None:
-        raise ValueError("--oracle-points needs a checkpoint whose head takes its key points "
+        raise ValueError(f"{flag} needs a checkpoint whose head takes its key points "
                          "(model.aux_in_context; see vlaconf-policy add-context)")
     if ckpt.norm.env_mean is None:
-        raise ValueError("--oracle-points needs the checkpoint's key-point normaliser "
+        raise ValueError(f"{flag} needs the checkpoint's key-point normaliser "
                          "(norm.env_mean), which this one lacks")
 
 
@@ -76,7 +76,7 @@ class PointsOnly(Wrapped):
     Patches the model's `velocity` in place: give it a `BuiltinVLA` used for nothing else."""
 
     def __init__(self, vla: BuiltinVLA | OraclePoints):
-        check(vla.ckpt)
+        check(vla.ckpt, "--points-only")
         self.vla = vla  # type: ignore[assignment]  # an OraclePoints delegates the same way
         model = vla.model
         inner = model.velocity

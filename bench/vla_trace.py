@@ -31,6 +31,7 @@ import torch
 from vlaconf.policies.base import Observation, PolicyOutput
 from vlaconf.policies.builtin_vla import BuiltinVLA
 from vlaconf.policies.experts import build_expert
+from vlaconf.policies.scripted_duck import wrap_half_turn
 from vlaconf.policies.vla_checkpoint import load
 from vlaconf.policies.vla_kinematics import TcpKinematics
 from vlaconf.runtime.dagger import chunk_deviation
@@ -110,8 +111,7 @@ def grasp_yaw_error(tcp_rot: np.ndarray, duck_rot: np.ndarray) -> float:
     body y, across the 44 mm) about world z [rad], modulo a half turn into [-pi/2, pi/2):
     what the scripted expert aligns to within 0.06 rad before it descends."""
     hand, duck = np.asarray(tcp_rot).reshape(3, 3)[:, 1], np.asarray(duck_rot).reshape(3, 3)[:, 1]
-    a = float(np.arctan2(hand[1], hand[0]) - np.arctan2(duck[1], duck[0]))
-    return (a + np.pi / 2) % np.pi - np.pi / 2
+    return wrap_half_turn(float(np.arctan2(hand[1], hand[0]) - np.arctan2(duck[1], duck[0])))
 
 
 def run(ckpt_path: Path, task_name: str, seed: int) -> tuple[list[dict[str, Any]], str]:

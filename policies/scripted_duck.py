@@ -88,7 +88,7 @@ class _State:
                    axis=sim["hinge_axis"], pot=sim["pot_pos"], pot_rot=sim["pot_rot"].reshape(3, 3))
 
 
-def _wrap_half_turn(a: float) -> float:
+def wrap_half_turn(a: float) -> float:
     """`a` modulo pi into [-pi/2, pi/2): the gripper is symmetric under a half turn."""
     return (a + math.pi / 2) % math.pi - math.pi / 2
 
@@ -164,7 +164,7 @@ class ScriptedDuckExpert:
 
     def _yaw_closing_along(self, angle: float) -> float:
         """Hand yaw (relative to home) that puts the closing axis along world `angle`."""
-        return _wrap_half_turn(angle - self._close0)
+        return wrap_half_turn(angle - self._close0)
 
     def _knob_yaw(self, s: _State) -> float:
         # Pinch axis along the hinge axis: the ball then pivots about it inside the pinch.
@@ -234,7 +234,7 @@ class ScriptedDuckExpert:
         c = self.config
         above = target + np.array([0.0, 0.0, c.approach_height])
         aligned = (np.linalg.norm(tcp[:2] - target[:2]) < c.xy_tol
-                   and abs(_wrap_half_turn(self._hold_yaw - yaw)) < c.yaw_tol)
+                   and abs(wrap_half_turn(self._hold_yaw - yaw)) < c.yaw_tol)
         if aligned and abs(tcp[2] - target[2]) < c.z_tol:
             self.phase = f"close_{name}"
             return _Line(target.copy(), yaw, 1.0)

@@ -36,6 +36,13 @@ ACTION_SPACES = ("joint_delta", "tcp_delta")
 LEARNED_PARTS = ("visual", "proprio", "keypoints")
 
 
+def check_learned_parts(parts: tuple[str, ...]) -> None:
+    """Raise ValueError naming any of `parts` that is not one of LEARNED_PARTS."""
+    unknown = sorted(set(parts) - set(LEARNED_PARTS))
+    if unknown:
+        raise ValueError(f"context_keep {unknown}: not learned parts {list(LEARNED_PARTS)}")
+
+
 @dataclass(frozen=True, kw_only=True)
 class VLAConfig:
     """Model shape. `chunk`: H rows per action chunk; `tap_layer` in 0..n_layers."""
@@ -380,9 +387,7 @@ class VLAModel(nn.Module):
                              "proprio the head keeps); see vlaconf-policy add-context")
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"context dropout must be in [0, 1], got {p}")
-        unknown = sorted(set(keep) - set(LEARNED_PARTS))
-        if unknown:
-            raise ValueError(f"context dropout keeps {unknown}: not learned parts {LEARNED_PARTS}")
+        check_learned_parts(keep)
         learned = self.context_dim - 3 * self.cfg.aux_points - self.cfg.state_dim
         drop = torch.rand(context.shape[0], generator=generator, device=context.device) < p
         mask = torch.ones_like(context)

@@ -27,7 +27,7 @@ from .vla_data import SCENE_KEY, DemoSet, load_demos
 from .vla_ema import WeightAverage
 from .vla_kinematics import TcpKinematics
 from .vla_layouts import LayoutBatcher, Layouts
-from .vla_model import LEARNED_PARTS, VLAConfig, VLAModel, key_point_loss
+from .vla_model import VLAConfig, VLAModel, check_learned_parts, key_point_loss
 from .vla_targets import Batcher, ChunkSpace, Normaliser
 from .vla_vocab import Vocab
 
@@ -320,9 +320,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
         provenance = {}
     if not 0.0 <= cfg.context_dropout <= 1.0:
         raise ValueError(f"context_dropout must be in [0, 1], got {cfg.context_dropout}")
-    unknown = sorted(set(cfg.context_keep) - set(LEARNED_PARTS))
-    if unknown:
-        raise ValueError(f"context_keep {unknown}: not learned parts {list(LEARNED_PARTS)}")
+    check_learned_parts(cfg.context_keep)
     if cfg.context_keep and not cfg.context_dropout:
         raise ValueError("context_keep names what --context-dropout leaves; it needs a dropout > 0")
     if cfg.context_dropout and not (model.cfg if model else cfg.model).aux_in_context:

@@ -27,7 +27,7 @@ class _StepChunks:
 
     def infer(self, obs: Any) -> PolicyOutput:
         rows = np.full((16, 8), float(obs.step))
-        rows[:, 7] = obs.step % 2
+        rows[:, 7] = float(obs.step > 0)  # open in the first chunk, closed after
         return PolicyOutput(actions=rows)
 
 
@@ -42,7 +42,7 @@ def test_rows_average_the_chunks_that_cover_their_step() -> None:
     rows = _at(policy, 2)
     np.testing.assert_array_equal(rows[:14, :7], 1.0)  # steps 2-15: chunks 0 and 2
     np.testing.assert_array_equal(rows[14:, :7], 2.0)  # steps 16-17: chunk 2 alone
-    np.testing.assert_array_equal(rows[:, 7], 0.0)  # the newest chunk's closure
+    np.testing.assert_array_equal(rows[:, 7], 1.0)  # the newest chunk's closure, not 0.5
     rows = _at(policy, 16)  # chunk 0 covered steps 0-15 only
     np.testing.assert_array_equal(rows[:2, :7], 9.0)  # steps 16-17: chunks 2 and 16
     np.testing.assert_array_equal(rows[2:, :7], 16.0)

@@ -84,6 +84,6 @@ def test_points_only_zeroes_the_learned_context_and_keeps_the_points_and_proprio
     assert seen and all(float(c[:, :learned].abs().max()) == 0.0 for c in seen)
     assert all(float(c[:, learned:].abs().max()) > 0.0 for c in seen)
     torch.testing.assert_close(seen[0][0, learned: learned + 3], torch.tensor([1.0, -0.4, -0.16]))
-    with pytest.raises(ValueError, match="aux_in_context"):
+    with pytest.raises(ValueError, match="--points-only needs .*aux_in_context"):
         PointsOnly(BuiltinVLA(_checkpoint(dataclasses.replace(CONTEXT, aux_in_context=False)),
                               threads=1))

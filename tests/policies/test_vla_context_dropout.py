@@ -96,7 +96,7 @@ def test_a_kept_part_stays_on_a_dropped_sample() -> None:
     torch.testing.assert_close(out[:, d: 2 * d], ctx[:, d: 2 * d])  # the proprio token
     assert torch.count_nonzero(out[:, 2 * d: 3 * d]) == 0  # the keypoint projection
     torch.testing.assert_close(out[:, 3 * d:], ctx[:, 3 * d:])  # the points and raw proprio
-    with pytest.raises(ValueError, match=r"keeps \['hands'\]: not learned parts"):
+    with pytest.raises(ValueError, match=r"context_keep \['hands'\]: not learned parts"):
         m.drop_learned_context(ctx, 1.0, keep=("hands",))
 
 
