@@ -108,6 +108,12 @@ class Retimed:
         self._last = (obs.step, rows)
         return PolicyOutput(actions=rows, features=out.features)
 
+    def follow(self, step: int, rows: FloatArray) -> None:
+        """Take `rows`, a chunk inferred at `step` by another policy and sent in place of this
+        one's, as the chunk in force: the next `infer` plans from the target the loop is
+        actually sending (a labeller running beside the sender, `MissedGraspExpert`)."""
+        self._last = (step, np.array(rows, dtype=np.float64))
+
     def _row_at(self, step: int) -> FloatArray | None:
         if self._last is None:
             return None

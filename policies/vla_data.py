@@ -12,7 +12,9 @@ invalid); `vla_targets` turns them into the model's chunk targets. Recordings wi
 `observation.environment_state` column (sim demos) also give the task key points.
 Noise-injected demos (DART, `vlaconf-sim collect --noise`) also hold `action.expert`, the
 expert's own row before the injected offset: it is the target there, while the target in
-force (the chunk's base) still comes from `action`, what was actually sent.
+force (the chunk's base) still comes from `action`, what was actually sent. Missed-grasp
+demos (`vlaconf-sim collect --miss`) hold it too, the real expert's row beside the rows of
+a copy aiming beside the target (`policies/missed_grasp.py`), and are read the same way.
 """
 
 from __future__ import annotations

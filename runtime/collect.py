@@ -37,13 +37,29 @@ class CollectJob:
     """noise_rad > 0: noise-injected demos (DART). The expert's rows plus a seeded OU joint
     offset (`NoisyExpert`, this std [rad]) are sent, so the arm visits states off the
     expert's path; the expert replans from the target in force and its own rows, recorded
-    as `action.expert`, are the corrections the VLA trains on."""
+    as `action.expert`, are the corrections the VLA trains on.
+
+    miss_share > 0: missed-grasp demos. Each of the task's grasps is missed on purpose with
+    this probability (`MissedGraspExpert`): the rows of an expert aiming beside the target
+    are sent, the real expert's rows for the same steps are recorded as `action.expert`, so
+    the demos hold the retry after a grasp closed on air."""
 
     task: str
     suite: str | None
     robot: str
     loop_config: str
     noise_rad: float = 0.0
+    miss_share: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.noise_rad > 0 and self.miss_share > 0:
+            raise ValueError("CollectJob: --noise and --miss each record their own "
+                             "action.expert; collect them into separate directories")
+
+    @property
+    def labelled(self) -> bool:
+        """Whether the sent rows differ from the expert's, so `action.expert` is recorded."""
+        return self.noise_rad > 0 or self.miss_share > 0
 
 
 @dataclass
@@ -51,7 +67,8 @@ class _Buffer:
     """Holds one episode's rows and frames (at record size) until it is judged."""
 
     sizes: dict[str, tuple[int, int]]
-    offset: Callable[[int], np.ndarray] | None = None  # step -> injected joint offset [rad]
+    # (step, the row that was due) -> the expert's own row for that step, the label
+    label: Callable[[int, np.ndarray], np.ndarray] | None = None
     steps: list[tuple[dict[str, Any], dict[str, np.ndarray]]] = field(default_factory=list)
 
     def start_episode(self, spec: EpisodeSpec) -> None:
@@ -60,10 +77,9 @@ class _Buffer:
     def step(self, record: StepRecord) -> None:
         row = EpisodeRecorder.row(record)
         row[ENVIRONMENT_STATE.name] = environment_state(record.obs.sim_state)
-        if self.offset is not None:
-            expert = np.array(row["action"], np.float32)  # a hold's NaN row stays NaN
-            expert[:7] -= self.offset(record.step).astype(np.float32)
-            row[ACTION_EXPERT.name] = expert
+        if self.label is not None:  # a hold's NaN row stays NaN
+            due = np.array(record.action, np.float64)
+            row[ACTION_EXPERT.name] = self.label(record.step, due).astype(np.float32)
         frames = {c: cv2.resize(record.obs.images[c], (w, h), interpolation=cv2.INTER_AREA)
                   if record.obs.images[c].shape[:2] != (h, w) else record.obs.images[c]
                   for c, (h, w) in self.sizes.items() if c in record.obs.images}
@@ -96,7 +112,7 @@ def record_sizes(task: Any) -> dict[str, tuple[int, int]]:
 def _episodes(job: CollectJob, seeds: list[int]) -> Iterator[Finished]:
     """Run `seeds` in one sim, yielding each episode as it finishes (nothing is held back)."""
     from vlaconf.drivers.description import load_robot
-    from vlaconf.policies.noisy_expert import ExpertNoise, NoisyExpert
+    from vlaconf.policies.noisy_expert import ExpertNoise
     from vlaconf.runtime.config import load_loop_config
     from vlaconf.runtime.loop import ControlLoop
     from vlaconf.runtime.sim_stack import build_policy, build_sim_stack
@@ -108,8 +124,9 @@ def _episodes(job: CollectJob, seeds: list[int]) -> Iterator[Finished]:
     noisy = job.noise_rad > 0
     policy = build_policy("noisy" if noisy else "scripted", stack, robot,
                           expert_noise=ExpertNoise(std_rad=job.noise_rad) if noisy else None)
-    buffer = _Buffer(record_sizes(task),
-                     offset=policy.offset_at if isinstance(policy, NoisyExpert) else None)
+    if job.miss_share > 0:
+        policy = _missing(policy, stack, robot, job.miss_share)
+    buffer = _Buffer(record_sizes(task), label=_labeller(policy))
     loop = ControlLoop(arm=stack.arm, gripper=stack.gripper, cameras=stack.cameras,
                        policy=policy, clock=stack.clock,
                        env=stack.env, config=cfg, sinks=[buffer], record_images=True)
@@ -124,6 +141,33 @@ def _episodes(job: CollectJob, seeds: list[int]) -> Iterator[Finished]:
     finally:
         loop.close()
         stack.close()
+
+
+def _labeller(policy: Any) -> Callable[[int, np.ndarray], np.ndarray] | None:
+    """The label of a row that was due: the row less the injected joint offset (DART), the
+    true expert's row (missed grasps), or None for the plain expert (no label column)."""
+    from vlaconf.policies.missed_grasp import MissedGraspExpert
+    from vlaconf.policies.noisy_expert import NoisyExpert
+
+    if isinstance(policy, MissedGraspExpert):
+        return policy.label_for
+    if isinstance(policy, NoisyExpert):
+        def dart(step: int, due: np.ndarray) -> np.ndarray:
+            out = due.copy()
+            out[:7] -= policy.offset_at(step)
+            return out
+        return dart
+    return None
+
+
+def _missing(expert: Any, stack: Any, robot: Any, share: float) -> Any:
+    """`expert` labelling the rows of a second instance that misses (`MissedGraspExpert`)."""
+    from vlaconf.policies.experts import build_expert
+    from vlaconf.policies.missed_grasp import MissedGraspExpert, miss_targets
+
+    aimed = build_expert(stack.world, robot.build_pinocchio(), robot.tcp_frame)
+    return MissedGraspExpert(expert, aimed, targets=miss_targets(stack.world.task_config.name),
+                             share=share)
 
 
 def _worker(job: CollectJob, seeds: list[int], out: Any) -> None:
@@ -162,14 +206,15 @@ def _results(job: CollectJob, seeds: list[int], workers: int) -> Iterator[Finish
 
 
 def _check_columns(out: Path, extra: tuple[Any, ...]) -> None:
-    """Refuse to append to a dataset recorded with or without --noise the other way."""
+    """Refuse to append to a dataset recorded with or without an action.expert (--noise,
+    --miss) the other way."""
     info = out / "meta" / "info.json"
     if not info.is_file():
         return
     have = ACTION_EXPERT.name in json.loads(info.read_text()).get("features", {})
     if have != (ACTION_EXPERT in extra):
         made = "with" if have else "without"
-        raise ValueError(f"{out}: recorded {made} --noise (column {ACTION_EXPERT.name!r}); "
+        raise ValueError(f"{out}: recorded {made} --noise/--miss (column {ACTION_EXPERT.name!r}); "
                          "collect the other kind into another directory")
 
 
@@ -191,7 +236,7 @@ def collect(job: CollectJob, *, out: Path, episodes: int, seed: int, workers: in
     counts = {"run": 0, "kept": 0, "succeeded": 0, "skipped": episodes - len(todo)}
     if not todo:
         return counts
-    extra_columns = (ENVIRONMENT_STATE, *((ACTION_EXPERT,) if job.noise_rad > 0 else ()))
+    extra_columns = (ENVIRONMENT_STATE, *((ACTION_EXPERT,) if job.labelled else ()))
     _check_columns(out, extra_columns)
     recorder = EpisodeRecorder.open(out, cameras=record_sizes(task),
                                     loop=load_loop_config(job.loop_config), robot=job.robot,
@@ -210,7 +255,8 @@ def collect(job: CollectJob, *, out: Path, episodes: int, seed: int, workers: in
                                            first_success_step=fin.first_success_step,
                                            extra={"reason": fin.reason,
                                                   "suite": job.suite or "standard",
-                                                  "expert_noise_rad": job.noise_rad})
+                                                  "expert_noise_rad": job.noise_rad,
+                                                  "expert_miss_share": job.miss_share})
                     counts["kept"] += 1
                 bar.update(tid, advance=1, kept=counts["kept"])
     finally:

@@ -39,6 +39,11 @@ def parser() -> argparse.ArgumentParser:
                    help="noise-injected demos (DART): send the expert's rows plus a seeded "
                    "joint offset of this std [rad] and record the expert's own rows as "
                    "action.expert, the recoveries the VLA trains on (default 0: plain demos)")
+    c.add_argument("--miss", type=float, default=0.0, metavar="P",
+                   help="missed-grasp demos: miss each of the task's grasps on purpose with "
+                   "probability P (aim beside it, close on air, open, re-approach) and record "
+                   "the real expert's rows as action.expert, the retries the VLA trains on "
+                   "(duck_into_cooker, fold_towel; default 0: none)")
     c.add_argument("--robot-config", default="fr3", help="robot config name or path")
     c.add_argument("--loop-config", default="default", help="loop config name or path")
     return p
@@ -57,18 +62,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not 0.0 <= args.noise <= 0.05:
         print(f"error: --noise must be in [0, 0.05] rad, got {args.noise}", file=sys.stderr)
         return 2
+    if not 0.0 <= args.miss <= 1.0:
+        print(f"error: --miss must be a probability in [0, 1], got {args.miss}", file=sys.stderr)
+        return 2
     try:
+        from vlaconf.policies.missed_grasp import miss_targets
         from vlaconf.sim.task_config import load_task
 
-        load_task(args.task, args.suite)  # validate before any process starts
+        task = load_task(args.task, args.suite)  # validate before any process starts
+        if args.miss > 0:
+            miss_targets(task.name)
         job = CollectJob(task=args.task, suite=args.suite, robot=args.robot_config,
-                         loop_config=args.loop_config, noise_rad=args.noise)
+                         loop_config=args.loop_config, noise_rad=args.noise, miss_share=args.miss)
         counts = collect(job, out=args.out, episodes=args.episodes, seed=args.seed,
                          workers=args.workers, keep_all=args.all)
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
-    except ValueError as exc:  # e.g. appending noisy demos to plain ones
+    except ValueError as exc:  # e.g. appending noisy demos to plain ones, --miss on the cup
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"collected {args.task}: ran {counts['run']}, succeeded {counts['succeeded']}, "

@@ -50,3 +50,34 @@ def test_standing_plan_stays() -> None:
     rows = np.tile(np.r_[np.linspace(-1, 1, 7), 0.5], (16, 1))
     out = retime(rows, v_start=np.zeros(7), dq_max=DQ, ddq_max=DDQ, dt=DT)
     np.testing.assert_array_equal(out, rows)
+
+
+def test_follow_makes_the_next_chunk_start_from_the_rows_another_policy_sent() -> None:
+    from vlaconf.policies.base import Observation, PolicyMetadata, PolicyOutput
+    from vlaconf.policies.retime import Retimed
+
+    class Inner:
+        metadata = PolicyMetadata(name="inner", chunk=16, control_hz=15.0, uses_images=False)
+        seen: list[np.ndarray | None] = []
+
+        def reset(self, *, instruction: str, seed: int) -> None: ...
+
+        def infer(self, obs: Observation) -> PolicyOutput:
+            self.seen.append(obs.commanded_q)
+            return PolicyOutput(actions=rows_along(0.0, start=0.3))
+
+    inner = Inner()
+    r = Retimed(inner, dq_max=DQ, ddq_max=DDQ)
+    r.reset(instruction="", seed=0)
+
+    def at(step: int) -> Observation:
+        return Observation(q=np.zeros(7), dq=np.zeros(7), gripper_width=0.08, gripper_command=0.0,
+                           instruction="", step=step, timestamp=step * DT)
+
+    first = r.infer(at(0)).actions
+    sent = rows_along(0.01, start=-0.2)  # another policy's chunk went out instead
+    r.follow(4, sent)
+    out = r.infer(at(6)).actions
+    np.testing.assert_allclose(inner.seen[-1], sent[2, :7])  # planned from what is sent now
+    np.testing.assert_allclose(out[0, :7], sent[2, :7])
+    assert not np.allclose(first[6, :7], sent[2, :7])  # its own chunk would have started elsewhere

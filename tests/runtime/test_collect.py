@@ -90,6 +90,27 @@ def test_noise_records_the_expert_rows_beside_the_sent_ones(tmp_path: Path,
     assert len(DatasetReader(out).episodes) == 1
 
 
+@pytest.mark.slow
+def test_miss_records_the_retry_labelled_by_the_real_expert(tmp_path: Path) -> None:
+    out = tmp_path / "miss"
+    # Seed 5000 of duck_into_cooker: both grasps missed (knob high, duck beside), both retried.
+    assert main(["collect", "--task", "duck_into_cooker", "--episodes", "1", "--seed", "5000",
+                 "--out", str(out), "--workers", "1", "--miss", "1", "--all"]) == 0
+    reader = DatasetReader(out)
+    ep = reader.episodes[0]
+    assert ep.extra["expert_miss_share"] == 1.0 and ep.extra["expert_noise_rad"] == 0.0
+    steps = reader.read_steps(0)
+    sent, label = steps["action"], steps["action.expert"]
+    ok = np.isfinite(sent).all(1)
+    closes = [int(np.sum(np.diff(a[ok, 7]) > 0)) for a in (sent, label)]
+    assert closes[0] > closes[1]  # the sent rows closed on air where the expert would not
+    differ = np.flatnonzero(np.abs(sent[ok] - label[ok]).max(1) > 1e-5)
+    assert len(differ) > 30
+    # After the last miss the two copies agree to the end of the episode.
+    assert differ[-1] < ok.sum() - 60
+    assert ep.success
+
+
 def test_bad_arguments_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["collect", "--task", "cup_on_table", "--episodes", "0", "--out",
                  str(tmp_path / "x")]) == 2
@@ -99,4 +120,13 @@ def test_bad_arguments_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert main(["collect", "--task", "cup_on_table", "--episodes", "1", "--noise", "0.5",
                  "--out", str(tmp_path / "x")]) == 2
     assert "--noise must be in [0, 0.05]" in capsys.readouterr().err
+    assert main(["collect", "--task", "cup_on_table", "--episodes", "1", "--miss", "1",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "built for ['duck_into_cooker', 'fold_towel'], not 'cup_on_table'" in capsys.readouterr().err
+    assert main(["collect", "--task", "fold_towel", "--episodes", "1", "--miss", "1.5",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "--miss must be a probability in [0, 1]" in capsys.readouterr().err
+    assert main(["collect", "--task", "fold_towel", "--episodes", "1", "--miss", "1",
+                 "--noise", "0.01", "--out", str(tmp_path / "x")]) == 2
+    assert "--noise and --miss" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
