@@ -71,14 +71,13 @@ class MissTarget:
 
 # Per task, the grasps in the order the expert makes them. Offsets follow the VLA's measured
 # misses (docs/policy_runs.md): the duck 3-10 cm off for most missed grasps, the towel's pinch
-# 1-2 cm off its grasp point. The knob's were 12-19 mm off or 10-14 mm high where the lid
-# stayed shut (z1, `bench/duck_grasp.py --point knob`); the knob's miss here is high, 15-25 mm,
-# because a pinch a centimetre off sideways catches the edge of the ball, and from that hold
-# the expert's swing makes no progress until the time limit (it never lets go to retry), so
-# such an episode never becomes a demo. The cup has none: its grasp works.
+# 1-2 cm off its grasp point; the knob 12-19 mm off or 10-14 mm high where the lid stayed
+# shut (z1, `bench/duck_grasp.py --point knob`). A knob pinch off sideways blocks on the
+# ball's edge or post, which the expert opens from after `DuckExpertConfig.blocked_time`; a
+# high one closes on air. The cup has none: its grasp works.
 MISS_TARGETS: dict[str, tuple[MissTarget, ...]] = {
-    "duck_into_cooker": (MissTarget(key="knob_pos", min_m=0.0, max_m=0.006, rise_min_m=0.015,
-                                    rise_m=0.025, grasp="knob"),
+    "duck_into_cooker": (MissTarget(key="knob_pos", min_m=0.005, max_m=0.018, rise_m=0.020,
+                                    grasp="knob"),
                          MissTarget(key="duck_pos", min_m=0.03, max_m=0.08, grasp="duck")),
     "fold_towel": (MissTarget(key="towel_verts", min_m=0.025, max_m=0.040),),
 }

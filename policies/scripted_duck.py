@@ -42,6 +42,10 @@ class DuckExpertConfig:
     z_tol: float = 0.008  # [m] at a waypoint's height
     yaw_tol: float = 0.06  # [rad] hand yaw aligned before descending
     close_time: float = 0.5  # [s] squeeze before moving what is held
+    # [s] a close still wider than its target after this is blocked (a finger on the knob's
+    # post or the lid's rim after a pinch off the ball): open and try again. A clean close
+    # on the knob reaches its width in 0.8 s, on the duck in 0.55 s (holdout demos).
+    blocked_time: float = 1.5
     lid_open_deg: float = 85.0  # the lid counts as open from here (it stays: frictionloss)
     lid_target_deg: float = 100.0  # swing to here, past vertical, then let go
     drop_clearance: float = 0.015  # [m] duck bottom above the rim when released
@@ -224,12 +228,14 @@ class ScriptedDuckExpert:
 
     def _grasp(self, obs: Observation, tcp: FloatArray, target: FloatArray, yaw: float,
                width: float, name: str) -> _Line:
-        """Open if closed on nothing, then reach above `target`, descend, close."""
-        if self._closing_on(obs, tcp, target, width):
+        """Open if closed on nothing or blocked, then reach above `target`, descend, close."""
+        blocked = (self._closed_since is not None
+                   and obs.timestamp - self._closed_since > self.config.blocked_time)
+        if self._closing_on(obs, tcp, target, width) and not blocked:
             self.phase = f"close_{name}"
             return self._hold(1.0)
         if obs.gripper_command > 0.5:
-            self.phase = "open"  # closed on nothing (a missed grasp, a dropped object)
+            self.phase = "open"  # closed on nothing or blocked (a missed grasp, a dropped object)
             return self._hold(0.0)
         c = self.config
         above = target + np.array([0.0, 0.0, c.approach_height])

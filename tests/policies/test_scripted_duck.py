@@ -14,7 +14,7 @@ from vlaconf.drivers.mujoco_gripper import MujocoGripper
 from vlaconf.policies.base import Observation, Policy
 from vlaconf.policies.experts import build_expert
 from vlaconf.policies.retime import Retimed
-from vlaconf.policies.scripted_duck import ScriptedDuckExpert
+from vlaconf.policies.scripted_duck import ScriptedDuckExpert, _State
 from vlaconf.sim.task_config import load_task
 from vlaconf.sim.world import SimWorld
 
@@ -178,3 +178,25 @@ def test_takeover_after_a_pause_with_lid_open(rig: Rig) -> None:
 def test_expert_succeeds_across_seeds(rig: Rig, seed: int) -> None:
     rig.world.reset(seed)
     assert rig.run(rig.expert()) is not None
+
+
+def test_a_close_blocked_wider_than_the_knob_opens_after_blocked_time(rig: Rig) -> None:
+    """Fingers stopped at 41 mm on the knob (22 mm): a finger on the ball's edge or post after
+    a pinch off the ball. The expert waits `blocked_time` for them to close, then opens."""
+    rig.world.reset(0)
+    pol = rig.expert()
+    state = rig.world.privileged_state()
+    yaw = pol._knob_yaw(_State.read(state))  # the hand at the knob, turned to pinch it
+    q = pol._ik.solve(np.asarray(rig.robot.home, dtype=np.float64), state["knob_pos"],
+                      pol._rot(yaw))
+
+    def at(t: float) -> Observation:
+        return Observation(q=q, dq=np.zeros(7), gripper_width=0.041, gripper_command=1.0,
+                           instruction="", step=int(t * 15), timestamp=t, sim_state=state)
+
+    pol.infer(at(0.0))
+    assert pol.phase == "close_knob"
+    pol.infer(at(pol.config.blocked_time - 0.1))
+    assert pol.phase == "close_knob"  # still closing: a clean close takes 0.8 s
+    out = pol.infer(at(pol.config.blocked_time + 0.1))
+    assert pol.phase == "open" and np.all(out.actions[:, 7] == 0.0)
