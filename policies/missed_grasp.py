@@ -74,7 +74,9 @@ class MissTarget:
 # 1-2 cm off its grasp point; the knob 12-19 mm off or 10-14 mm high where the lid stayed
 # shut (z1, `bench/duck_grasp.py --point knob`). A knob pinch off sideways blocks on the
 # ball's edge or post, which the expert opens from after `DuckExpertConfig.blocked_time`; a
-# high one closes on air. The cup has none: its grasp works.
+# high one closes on air. The towel's offset is larger than its misses: 1-2 cm in a random
+# direction still pinched cloth in 3 of 3 trials; the fingers must land past the corner's
+# tip to close on air. The cup has none: its grasp works.
 MISS_TARGETS: dict[str, tuple[MissTarget, ...]] = {
     "duck_into_cooker": (MissTarget(key="knob_pos", min_m=0.005, max_m=0.018, rise_m=0.020,
                                     grasp="knob"),
