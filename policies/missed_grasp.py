@@ -104,6 +104,10 @@ class MissedGraspExpert:
             raise ValueError("MissedGraspExpert needs two expert instances, got one twice")
         if not 0.0 < share <= 1.0:
             raise ValueError(f"MissedGraspExpert share must be in (0, 1], got {share}")
+        # Without it the true copy plans from its own unsent path, and its rows are no labels.
+        if not callable(getattr(true, "follow", None)):
+            raise TypeError(f"MissedGraspExpert's true copy must take the sent chunk "
+                            f"(`Retimed.follow`); {type(true).__name__} has no follow()")
         self.true, self.aimed, self.targets, self.share = true, aimed, targets, share
         self.pending: list[tuple[MissTarget, FloatArray]] = []
         self.spent: list[str] = []
@@ -133,9 +137,7 @@ class MissedGraspExpert:
             self._armed_at = None
         true_rows = np.asarray(self.true.infer(obs).actions, dtype=np.float64)
         sent = np.asarray(self.aimed.infer(self._aimed_view(obs)).actions, dtype=np.float64)
-        follow = getattr(self.true, "follow", None)  # `Retimed`: plan from what is sent
-        if follow is not None:
-            follow(obs.step, sent)
+        self.true.follow(obs.step, sent)  # type: ignore[attr-defined]  # checked in __init__
         phase = str(getattr(self.aimed, "phase", ""))
         if (self._armed_at is None and self.pending and phase.startswith("close")
                 and self.pending[0][0].grasp in phase):

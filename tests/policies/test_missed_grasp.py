@@ -132,6 +132,11 @@ def test_refusals_name_what_is_wrong() -> None:
         MissedGraspExpert(one, one, targets=TARGETS, share=1.0)
     with pytest.raises(ValueError, match=r"share must be in \(0, 1\]"):
         MissedGraspExpert(_Stub(), _Stub(), targets=TARGETS, share=0.0)
+    class _Unfollowing(_Stub):
+        follow = None  # type: ignore[assignment]
+
+    with pytest.raises(TypeError, match="_Unfollowing has no follow"):
+        MissedGraspExpert(_Unfollowing(), _Stub(), targets=TARGETS, share=1.0)
     with pytest.raises(ValueError, match="MissTarget knob_pos"):
         MissTarget(key="knob_pos", min_m=0.02, max_m=0.01)
     with pytest.raises(ValueError, match="built for .*fold_towel.*not 'cup_on_table'"):
