@@ -36,7 +36,10 @@ class BuiltinVLA:
     gripper_levels: the closures the demos command, e.g. (0, 0.2, 1) where the towel's
     expert approaches with its fingers at 60 mm; the sampled closure is sent as the nearest.
     None: the levels the checkpoint's training recorded (`train.gripper_levels`), and for a
-    checkpoint without them the threshold rule;
+    checkpoint without them the threshold rule. A checkpoint that recorded them per
+    instruction (`train.gripper_levels_by_instruction`) sends each instruction's own, set
+    at `reset`, so the duck never gets the towel's 0.2; an instruction it has none for
+    gets the levels of all the demos;
     gripper_threshold: that rule, closure above it sent as 1 (closed), else 0, which sends
     the towel's 0.2 as fully open (None = as sampled, recorded levels or not);
     noise_scale: the flow's starting noise (1 = as trained; 0 = from the origin, the same
@@ -62,14 +65,8 @@ class BuiltinVLA:
         # narrower fingers as a grasp (measured, docs/policy.md). The cup's and the duck's
         # experts command 0 or 1; the towel's also 0.2, which the threshold sends as 0.
         self.gripper_threshold = gripper_threshold
-        recorded = self.ckpt.train.get("gripper_levels")
-        if gripper_levels is None and gripper_threshold is not None and recorded and len(recorded) > 1:
-            try:
-                self.gripper_levels: npt.NDArray[np.float64] | None = _levels(recorded)
-            except ValueError as exc:
-                raise ValueError(f"checkpoint field 'train.gripper_levels': {exc}") from None
-        else:
-            self.gripper_levels = None if gripper_levels is None else _levels(gripper_levels)
+        self._fixed_levels, self._levels_by_instruction = self._closure_levels(gripper_levels)
+        self.gripper_levels = self._fixed_levels
         if threads is not None:
             torch.set_num_threads(threads)
         self.camera = self.ckpt.camera.removeprefix("observation.images.")
@@ -90,11 +87,38 @@ class BuiltinVLA:
         return self.cfg.d_model, self.cfg.d_model
 
     def reset(self, *, instruction: str, seed: int) -> None:
-        """Tokenise the instruction and reseed the flow noise (same seed, same chunks)."""
+        """Tokenise the instruction, pick its closure levels and reseed the flow noise (same
+        seed, same chunks)."""
         words, mask = self.ckpt.vocab.encode(instruction, self.cfg.max_words)
         self._words = torch.from_numpy(words)[None]
         self._mask = torch.from_numpy(mask)[None]
         self._gen = torch.Generator().manual_seed(int(seed))
+        self.gripper_levels = self._levels_by_instruction.get(_words(instruction),
+                                                              self._fixed_levels)
+
+    def _closure_levels(self, given: Sequence[float] | None) -> tuple[
+            npt.NDArray[np.float64] | None, dict[str, npt.NDArray[np.float64]]]:
+        """(levels for any instruction, levels by normalised instruction) under the
+        constructor's rule; the recorded ones are validated here, naming the field."""
+        if given is not None:
+            return _levels(given), {}
+        recorded = self.ckpt.train.get("gripper_levels")
+        if self.gripper_threshold is None or not recorded or len(recorded) < 2:
+            return None, {}
+        try:
+            fixed = _levels(recorded)
+        except ValueError as exc:
+            raise ValueError(f"checkpoint field 'train.gripper_levels': {exc}") from None
+        by_text: dict[str, npt.NDArray[np.float64]] = {}
+        for text, levels in (self.ckpt.train.get("gripper_levels_by_instruction") or {}).items():
+            if len(levels) < 2:  # an instruction whose demos never opened: all the demos'
+                continue
+            try:
+                by_text[_words(text)] = _levels(levels)
+            except ValueError as exc:
+                raise ValueError(f"checkpoint field 'train.gripper_levels_by_instruction' "
+                                 f"[{text!r}]: {exc}") from None
+        return fixed, by_text
 
     def _image(self, obs: Observation) -> torch.Tensor:
         if self.camera not in obs.images:
@@ -145,6 +169,11 @@ class BuiltinVLA:
         elif self.gripper_threshold is not None:
             actions[:, 7] = (actions[:, 7] > self.gripper_threshold).astype(np.float64)
         return PolicyOutput(actions=actions, features=self._tap(out))
+
+
+def _words(text: str) -> str:
+    """An instruction as the level table keys it: lower case, single spaces."""
+    return " ".join(text.lower().split())
 
 
 def _levels(levels: Sequence[float]) -> npt.NDArray[np.float64]:

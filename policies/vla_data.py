@@ -94,11 +94,13 @@ class DemoSet:
         """The gripper closures the demos command, each on at least `min_share` of the rows
         (rounded to 1e-3): (0, 1) for the cup's and the duck's experts, (0, 0.2, 1) with the
         towel's, whose hand approaches at 0.2 (fingers 60 mm apart)."""
-        col = self.action[:, 7]
-        values, counts = np.unique(np.round(col[np.isfinite(col)].astype(np.float64), 3),
-                                   return_counts=True)
-        return [float(v) for v, c in zip(values, counts, strict=True)
-                if c >= min_share * max(1, int(counts.sum()))]
+        return _levels_of(self.action[:, 7], min_share)
+
+    def closure_levels_by_instruction(self, min_share: float = 0.005) -> dict[str, list[float]]:
+        """`closure_levels` of each instruction's rows alone, keyed by the instruction text:
+        the towel's 0.2 belongs to the towel, and sent on the duck it is a half-open hand."""
+        return {text: _levels_of(self.action[self.instruction == i, 7], min_share)
+                for i, text in enumerate(self.instructions)}
 
     def step_tasks(self) -> npt.NDArray[np.str_]:
         """(N,) the task name of each step (episodes are contiguous, in `tasks` order)."""
@@ -110,6 +112,13 @@ class DemoSet:
         raw = np.arange(len(self))[:, None] + np.arange(horizon)[None, :]
         last = self.episode_end[:, None] - 1
         return np.minimum(raw, last), raw <= last
+
+
+def _levels_of(col: F32, min_share: float) -> list[float]:
+    values, counts = np.unique(np.round(col[np.isfinite(col)].astype(np.float64), 3),
+                               return_counts=True)
+    return [float(v) for v, c in zip(values, counts, strict=True)
+            if c >= min_share * max(1, int(counts.sum()))]
 
 
 def _col(table: Any, name: str, path: Path) -> list[Any]:

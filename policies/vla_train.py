@@ -372,6 +372,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "unfreeze_keypoints": cfg.unfreeze_keypoints,
                        "correction_share": cfg.correction_share,
                        "gripper_levels": demos.closure_levels(),
+                       "gripper_levels_by_instruction": demos.closure_levels_by_instruction(),
                        "steps_per_task": {t: len(g) for t, g in
                                           zip(sampler.tasks, sampler.groups, strict=True)}})
 

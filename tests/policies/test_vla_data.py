@@ -114,6 +114,7 @@ def test_train_then_resume_continues_the_count(tmp_path: Path, demo_dir: Path) -
     assert r2.steps == 6 and r2.samples == 24
     loaded = ck.load(out)
     assert loaded.train["train_steps"] == 6 and loaded.train["episodes"] == 2
+    assert loaded.train["gripper_levels_by_instruction"] == {INSTR: [0.0, 1.0]}
     assert [h["from_step"] for h in loaded.train["history"]] == [0, 3]
     assert loaded.model.cfg.tap_layer == TINY.tap_layer
 

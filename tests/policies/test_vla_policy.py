@@ -213,6 +213,44 @@ def test_recorded_gripper_levels_are_the_default() -> None:
         BuiltinVLA(ck)
 
 
+TOWEL = "fold the towel in half"
+
+
+def test_closure_levels_are_recorded_per_instruction() -> None:
+    demos = synthetic_demos()
+    demos.action[30:32, 7] = 0.2  # rows of the second instruction approach at 0.2
+    demos.instruction[25:35] = 1
+    demos.instructions.append(TOWEL)
+    assert demos.closure_levels() == [0.0, 0.2, 1.0]
+    assert demos.closure_levels_by_instruction() == {INSTRUCTION: [0.0, 1.0],
+                                                     TOWEL: [0.2, 1.0]}
+
+
+def test_each_instruction_sends_its_own_recorded_levels() -> None:
+    ck = tiny_checkpoint()
+    ck.train["gripper_levels"] = [0.0, 0.2, 1.0]
+    ck.train["gripper_levels_by_instruction"] = {INSTRUCTION: [0.0, 1.0],
+                                                 TOWEL: [0.0, 0.2, 1.0], "never opened": [1.0]}
+    policy = BuiltinVLA(ck, flow_steps=4)
+    sampled = BuiltinVLA(ck, flow_steps=4, gripper_threshold=None)
+    for text, want in ((INSTRUCTION, [0.0, 1.0]), ("  Put the CUP on the black area of the table",
+                       [0.0, 1.0]), (TOWEL, [0.0, 0.2, 1.0]), ("something else", [0.0, 0.2, 1.0]),
+                       ("never opened", [0.0, 0.2, 1.0])):
+        policy.reset(instruction=text, seed=3)
+        assert list(policy.gripper_levels) == want, text
+    policy.reset(instruction=INSTRUCTION, seed=3)
+    sampled.reset(instruction=INSTRUCTION, seed=3)
+    raw = sampled.infer(observation()).actions[:, 7]
+    np.testing.assert_array_equal(policy.infer(observation()).actions[:, 7],
+                                  (raw > 0.5).astype(float))  # the 0.2 is never sent on the cup
+    given = BuiltinVLA(ck, flow_steps=4, gripper_levels=(0.0, 0.2, 1.0))  # given ones win
+    given.reset(instruction=INSTRUCTION, seed=3)
+    assert list(given.gripper_levels) == [0.0, 0.2, 1.0]
+    ck.train["gripper_levels_by_instruction"] = {TOWEL: [0.0, 2.0]}
+    with pytest.raises(ValueError, match=r"'train.gripper_levels_by_instruction' \['fold the"):
+        BuiltinVLA(ck)
+
+
 def test_demos_record_the_closures_they_command() -> None:
     demos = synthetic_demos()
     demos.action[:, 7] = np.where(np.arange(len(demos)) % 3 == 0, 0.2, 1.0)
