@@ -56,6 +56,9 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--max-episodes", type=int, default=None, help="use at most N episodes")
     t.add_argument("--no-task-balance", action="store_true",
                    help="sample steps uniformly (default: a task uniformly, then its step)")
+    t.add_argument("--task-weights", nargs="+", default=[], metavar="TASK=W",
+                   help="relative draw weights of tasks under task balance (unnamed: 1), "
+                        "e.g. cup_on_table=0.5")
     t.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     t.add_argument("--action-space", choices=("joint_delta", "tcp_delta"), default=None,
                    help="chunk targets: joint deltas or TCP motions (docs/policy.md)")
@@ -162,6 +165,21 @@ def _model_config(args: argparse.Namespace) -> VLAConfig:
     return replace(VLAConfig(), **kw)  # type: ignore[arg-type]
 
 
+def _task_weights(items: list[str]) -> tuple[tuple[str, float], ...]:
+    """["cup_on_table=0.5", ...] -> (("cup_on_table", 0.5), ...); refused before any demo loads."""
+    out: list[tuple[str, float]] = []
+    for item in items:
+        name, eq, value = item.partition("=")
+        try:
+            weight = float(value) if eq and name else float("nan")
+        except ValueError:
+            weight = float("nan")
+        if not weight > 0 or weight == float("inf"):
+            raise ValueError(f"--task-weights {item!r}: want TASK=W with W a positive number")
+        out.append((name, weight))
+    return tuple(out)
+
+
 def _layouts(args: argparse.Namespace) -> int:
     if args.count < 1:
         raise ValueError(f"--count must be >= 1, got {args.count}")
@@ -226,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
             cfg = replace(cfg, context_dropout=args.context_dropout)
         if args.context_keep:
             cfg = replace(cfg, context_keep=tuple(args.context_keep))
+        if args.task_weights:
+            cfg = replace(cfg, task_weights=_task_weights(args.task_weights))
         if args.attention is not None:
             cfg = replace(cfg, attention=args.attention)
         if args.layouts:

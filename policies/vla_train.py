@@ -110,6 +110,11 @@ class TrainConfig:
     # over steps the task with the fewest demo steps (the towel: 127 of 767 episodes in
     # the 2026-12-14 run, 0/20 there) got the fewest updates though it is the hardest.
     task_balance: bool = True
+    # Relative draw weight of a task under task_balance, (name, weight) pairs; a task not
+    # named weighs 1 (() = each task a third). The cup was above the band in every recent
+    # run while the duck and the towel gained with training minutes (docs/policy_runs.md),
+    # so a lighter cup gives the other two more of the same budget.
+    task_weights: tuple[tuple[str, float], ...] = ()
     # Share of the budget (time or max_steps, as the schedule's) that trains the keypoint
     # path alone on the key-point loss (demo frames and layouts), before it is frozen and
     # the rest trains on the flow loss (0 = one stage, everything end to end). The 128 px
@@ -173,11 +178,13 @@ class StepSampler:
     `correction_share` > 0 that share of a task's draws (of all draws, unbalanced) comes
     from its correction steps where it has any, the rest from its other steps."""
 
-    def __init__(self, demos: DemoSet, *, balanced: bool, correction_share: float = 0.0) -> None:
+    def __init__(self, demos: DemoSet, *, balanced: bool, correction_share: float = 0.0,
+                 weights: tuple[tuple[str, float], ...] = ()) -> None:
         step_task = demos.step_tasks()
         self.tasks = sorted(set(demos.tasks))
         self.groups = [np.flatnonzero(step_task == name).astype(np.int64) for name in self.tasks]
         self.balanced = balanced and len(self.tasks) > 1
+        self.weights = self._task_weights(weights, balanced)
         self.share = correction_share
         fixed = demos.corrected if demos.corrected is not None else np.zeros(len(demos), bool)
         pools = self.groups if self.balanced else [np.arange(len(demos), dtype=np.int64)]
@@ -185,11 +192,33 @@ class StepSampler:
         self._pools = [(g[~fixed[g]], g[fixed[g]]) if correction_share > 0 and fixed[g].any()
                        and (~fixed[g]).any() else (g, g[:0]) for g in pools]
 
+    def _task_weights(self, weights: tuple[tuple[str, float], ...], balanced: bool
+                      ) -> dict[str, float]:
+        """Each task's draw probability under balance ({} = uniform, the draws as before)."""
+        if not weights:
+            return {}
+        if not balanced:
+            raise ValueError("task weights need task balance (they weigh the per-task draw)")
+        given = dict(weights)
+        unknown = sorted(set(given) - set(self.tasks))
+        if unknown:
+            raise ValueError(f"task weights name tasks the demos lack: {unknown} "
+                             f"(the demos have {self.tasks})")
+        bad = {t: w for t, w in given.items() if not (np.isfinite(w) and w > 0)}
+        if bad:
+            raise ValueError(f"task weights must be positive, got {bad}")
+        raw = [given.get(t, 1.0) for t in self.tasks]
+        return {t: w / sum(raw) for t, w in zip(self.tasks, raw, strict=True)}
+
     def draw(self, rng: np.random.Generator, n: int) -> npt.NDArray[np.int64]:
-        # Without a correction share the draws are the same as before it existed (seeds of
-        # documented runs reproduce them).
-        which = (rng.integers(0, len(self._pools), size=n) if len(self._pools) > 1
-                 else np.zeros(n, np.int64))
+        # Without a correction share or task weights the draws are the same as before they
+        # existed (seeds of documented runs reproduce them).
+        if self.weights and self.balanced:
+            which = rng.choice(len(self._pools), size=n, p=[self.weights[t] for t in self.tasks])
+        elif len(self._pools) > 1:
+            which = rng.integers(0, len(self._pools), size=n)
+        else:
+            which = np.zeros(n, np.int64)
         fix = rng.random(n) < self.share if self.share > 0 else np.zeros(n, bool)
         out = np.empty(n, np.int64)
         for k, (plain, fixes) in enumerate(self._pools):
@@ -351,7 +380,8 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                       shift=cfg.shift_px, space=space, aux_points=model.cfg.aux_points)
     rng = np.random.default_rng(cfg.seed + step0)
     layouts = _layout_batcher(cfg, model.cfg, norm, demos.tasks)
-    sampler = StepSampler(demos, balanced=cfg.task_balance, correction_share=cfg.correction_share)
+    sampler = StepSampler(demos, balanced=cfg.task_balance, correction_share=cfg.correction_share,
+                          weights=cfg.task_weights)
     stage = _keypoint_stage(cfg, model, demos, provenance, step0)
     gen = torch.Generator().manual_seed(cfg.seed + step0)
     history = [*provenance.get("history", []), {"command": command, "from_step": step0}]
@@ -364,6 +394,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "context_dropout": cfg.context_dropout,
                        "context_keep": list(cfg.context_keep),
                        "attention": cfg.attention, "task_balance": sampler.balanced,
+                       "task_weights": sampler.weights,
                        "layouts": [str(p) for p in cfg.layouts],
                        "layout_frames": 0 if layouts is None else len(layouts.frames),
                        "layout_batch": cfg.layout_batch, "layout_weight": cfg.layout_weight,

@@ -56,6 +56,42 @@ def test_a_correction_share_draws_that_share_of_a_task_from_its_corrections() ->
         TrainConfig(correction_share=1.0)
 
 
+def test_task_weights_set_each_tasks_share_of_the_draws() -> None:
+    d = demos([40, 10, 50, 20], ["cup_on_table", "fold_towel", "cup_on_table", "duck_into_cooker"])
+    towel, duck = np.arange(40, 50), np.arange(100, 120)
+    s = StepSampler(d, balanced=True, weights=(("cup_on_table", 0.5),))  # the others weigh 1
+    assert s.weights == {"cup_on_table": 0.2, "duck_into_cooker": 0.4, "fold_towel": 0.4}
+    draws = s.draw(np.random.default_rng(0), 40_000)
+    assert abs(np.isin(draws, towel).mean() - 0.4) < 0.02
+    assert abs(np.isin(draws, duck).mean() - 0.4) < 0.02
+    assert set(draws.tolist()) == set(range(120))
+    # No weights: the draws of the sampler before they existed.
+    a = StepSampler(d, balanced=True).draw(np.random.default_rng(1), 300)
+    b = StepSampler(d, balanced=True, weights=()).draw(np.random.default_rng(1), 300)
+    assert a.tolist() == b.tolist() and StepSampler(d, balanced=True).weights == {}
+    with pytest.raises(ValueError, match=r"tasks the demos lack: \['cup'\] \(the demos have"):
+        StepSampler(d, balanced=True, weights=(("cup", 0.5),))
+    with pytest.raises(ValueError, match="must be positive"):
+        StepSampler(d, balanced=True, weights=(("fold_towel", 0.0),))
+    with pytest.raises(ValueError, match="need task balance"):
+        StepSampler(d, balanced=False, weights=(("fold_towel", 2.0),))
+
+
+def test_cli_task_weights_are_refused_before_loading(capsys: pytest.CaptureFixture[str]) -> None:
+    from vlaconf.policies.vla_cli import _task_weights, main
+
+    assert _task_weights(["cup_on_table=0.5", "fold_towel=2"]) == (("cup_on_table", 0.5),
+                                                                   ("fold_towel", 2.0))
+    for bad in ("cup_on_table", "cup_on_table=", "=1", "cup_on_table=x", "cup_on_table=-1",
+                "cup_on_table=inf"):
+        with pytest.raises(ValueError, match=f"--task-weights '{bad}'"):
+            _task_weights([bad])
+    # The CLI names it before reading a demo (the directory does not exist).
+    assert main(["train", "--demos", "/nonexistent", "--out", "/tmp/never.safetensors",
+                 "--task-weights", "cup_on_table=0"]) == 2
+    assert "--task-weights 'cup_on_table=0'" in capsys.readouterr().err
+
+
 def test_step_tasks_name_each_steps_episode_task() -> None:
     d = demos([3, 2, 1], ["cup_on_table", "fold_towel", "cup_on_table"])
     assert d.step_tasks().tolist() == ["cup_on_table"] * 3 + ["fold_towel"] * 2 + ["cup_on_table"]
