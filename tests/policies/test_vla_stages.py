@@ -11,7 +11,8 @@ import torch
 from vlaconf.policies import vla_checkpoint as ck
 from vlaconf.policies.vla_cli import _model_config, _parser
 from vlaconf.policies.vla_model import VLAModel
-from vlaconf.policies.vla_train import KeypointStage, TrainConfig, train
+from vlaconf.policies.vla_schedule import KeypointStage
+from vlaconf.policies.vla_train import TrainConfig, train
 from vlaconf.tests.policies.test_vla_data import write_demos
 from vlaconf.tests.policies.test_vla_model import TINY
 

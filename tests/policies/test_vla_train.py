@@ -8,7 +8,8 @@ import pytest
 from vlaconf.policies import vla_train
 from vlaconf.policies.vla_cli import _parser
 from vlaconf.policies.vla_data import DemoSet
-from vlaconf.policies.vla_train import StepSampler, TrainConfig, native_bf16
+from vlaconf.policies.vla_schedule import StepSampler
+from vlaconf.policies.vla_train import TrainConfig, native_bf16
 
 
 def demos(lengths: list[int], tasks: list[str]) -> DemoSet:
