@@ -74,6 +74,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="dilations of 3x3 convs on the keypoint stem's half-size branch (default none)")
     t.add_argument("--aux-in-context", action="store_true",
                    help="give the head the predicted key points and the raw proprio")
+    t.add_argument("--relative-points", action="store_true",
+                   help="train a linear read-out of the head's learned context to give each "
+                        "key point minus the TCP (tcp_delta models with key points)")
     t.add_argument("--context-dropout", type=float, default=None, metavar="P",
                    help="share of samples whose head sees only the key points and raw proprio "
                         "(aux_in_context models; docs/policy.md)")
@@ -147,6 +150,8 @@ def _model_config(args: argparse.Namespace) -> VLAConfig:
         kw["aux_points"] = args.aux_points
     if args.aux_in_context:
         kw["aux_in_context"] = True
+    if args.relative_points:
+        kw["relative_points"] = True
     if args.keypoint_image is not None:
         kw["keypoint_image"] = args.keypoint_image
     if args.keypoint_dilations is not None:

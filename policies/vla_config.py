@@ -75,10 +75,20 @@ class VLAConfig:
     # keypoints and a transformer state (v3 runs: 0.6 cm median localisation on demo
     # frames, yet the arm stopped 5-10 cm from the cup).
     aux_in_context: bool = False
+    # A linear read-out of the head's learned context (pooled visual tokens, proprio token,
+    # keypoint projection) is trained to give each key point minus the TCP position
+    # (`VLAModel.relative_loss`). That context, which the head acts on, placed the cup to
+    # 0.7 cm of the hand and the duck only to 4 cm (z1's ridge probe), while the head
+    # followed little of the points it was handed: the true ones bought z1's duck nothing
+    # and f1's two seeds in 20 (docs/policy_runs.md).
+    relative_points: bool = False
 
     def __post_init__(self) -> None:
         if self.aux_in_context and not self.aux_points:
             raise ValueError("aux_in_context needs aux_points > 0")
+        if self.relative_points and (not self.aux_points or self.action_space != "tcp_delta"):
+            raise ValueError("relative_points needs aux_points > 0 and the tcp_delta action "
+                             "space (its proprio holds the TCP position)")
         object.__setattr__(self, "keypoint_dilations", tuple(self.keypoint_dilations))  # JSON: a list
         object.__setattr__(self, "keypoint_coarse_dilations", tuple(self.keypoint_coarse_dilations))
         if not self.keypoint_dilations or any(d < 1 for d in self.keypoint_dilations):

@@ -49,6 +49,14 @@ class TrunkOutput:
     language_mask: Tensor
     keypoint_xy: Tensor | None = None  # (B, 2K) in [-1, 1]; None without keypoints
     key_points: Tensor | None = None  # (B, 3 * aux_points) predicted, normalised
+    # (B, 3 * aux_points) key point minus TCP [RELATIVE_SCALE m] read from the learned
+    # context (relative_points models); None otherwise
+    relative: Tensor | None = None
+
+
+# Unit [m] of the relative read-out's targets: the hand-object offsets the head acts on
+# are centimetres to a few decimetres.
+RELATIVE_SCALE = 0.1
 
 
 def key_point_loss(pred: Tensor, env: Tensor) -> Tensor:
@@ -139,12 +147,19 @@ class VLAModel(nn.Module):
             width = cfg.head_hidden
         head.append(nn.Linear(width, flat))
         self.head = nn.Sequential(*head)
+        self.relative_head = (nn.Linear(self.learned_dim, 3 * cfg.aux_points)
+                              if cfg.relative_points else None)
+
+    @property
+    def learned_dim(self) -> int:
+        """Columns of the context's learned parts (LEARNED_PARTS present), which lead it."""
+        return (3 if self.cfg.keypoints else 2) * self.cfg.d_model
 
     @property
     def context_dim(self) -> int:
         cfg = self.cfg
         extra = 3 * cfg.aux_points + cfg.state_dim if cfg.aux_in_context else 0
-        return (3 if cfg.keypoints else 2) * cfg.d_model + extra
+        return self.learned_dim + extra
 
     def _keypoint_features(self, x_in: Tensor) -> Tensor:
         """(B, 3, S, S) in [-1, 1] -> (B, 16, S/2, S/2): the separate keypoint stem, plus the
@@ -199,13 +214,15 @@ class VLAModel(nn.Module):
             xy = self._keypoint_xy(self._keypoint_features(x_in)
                                    if self.keypoint_stem is not None else fine)
             parts.append(self.keypoint_proj(xy.to(fine.dtype)).to(x.dtype))
+        relative = (self.relative_head(torch.cat(parts, dim=-1))
+                    if self.relative_head is not None else None)
         points = self.aux_head(xy) if self.aux_head is not None and xy is not None else None
         if cfg.aux_in_context and points is not None:
             parts += [points.to(x.dtype), state.to(x.dtype)]
         context = torch.cat(parts, dim=-1)
         return TrunkOutput(context=context, visual=tapped[:, :nv],
                            language=tapped[:, nv: nv + nw], language_mask=word_mask,
-                           keypoint_xy=xy, key_points=points)
+                           keypoint_xy=xy, key_points=points, relative=relative)
 
     def locate(self, image: Tensor) -> Tensor:
         """image (B, 3, S, S) in [0, 1] -> (B, 3 * aux_points) normalised key points, by the
@@ -275,7 +292,8 @@ class VLAModel(nn.Module):
     def loss(self, image: Tensor, words: Tensor, word_mask: Tensor, state: Tensor,
              actions: Tensor, action_valid: Tensor, generator: torch.Generator | None = None,
              *, flow_samples: int = 1, env: Tensor | None = None, aux_weight: float = 1.0,
-             context_dropout: float = 0.0, context_keep: tuple[str, ...] = ()) -> Tensor:
+             context_dropout: float = 0.0, context_keep: tuple[str, ...] = (),
+             relative: Tensor | None = None, relative_weight: float = 1.0) -> Tensor:
         """Flow-matching MSE (+ the auxiliary key-point loss). actions (B, H, A) normalised;
         action_valid (B, H) bool marks rows inside the episode (padding rows past the end
         are down-weighted, not dropped: they repeat the last action, i.e. 'stay').
@@ -283,7 +301,9 @@ class VLAModel(nn.Module):
         trunk is not). env (B, 3 * aux_points) normalised key points, NaN where absent.
         context_dropout: the share of samples whose head sees only the key points and the
         raw proprio (`drop_learned_context`; `context_keep` the learned parts it leaves); 0
-        draws nothing, so the loss is as before."""
+        draws nothing, so the loss is as before. relative (B, 3 * aux_points): key points
+        minus the TCP [RELATIVE_SCALE m], NaN where absent, the read-out's target
+        (relative_points models), weighted by `relative_weight`."""
         out = self.trunk(image, words, word_mask, state)
         n = max(1, flow_samples)
         context = out.context
@@ -301,6 +321,8 @@ class VLAModel(nn.Module):
         loss = (err * weight).sum() / (weight.sum() * self.cfg.action_dim)
         if env is not None and out.key_points is not None:
             loss = loss + aux_weight * key_point_loss(out.key_points, env)
+        if relative is not None and out.relative is not None:
+            loss = loss + relative_weight * key_point_loss(out.relative, relative)
         return loss
 
     @torch.no_grad()

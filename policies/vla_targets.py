@@ -20,6 +20,7 @@ import torch
 
 from .vla_data import ENV_SIZE, F32, DemoSet
 from .vla_kinematics import TcpKinematics, proprio_features
+from .vla_model import RELATIVE_SCALE
 from .vla_vocab import Vocab
 
 
@@ -158,11 +159,15 @@ class Batcher:
 
     def __init__(self, demos: DemoSet, norm: Normaliser, vocab: Vocab, *, horizon: int,
                  max_words: int, shift: int = 4, space: ChunkSpace | None = None,
-                 aux_points: int = 0):
+                 aux_points: int = 0, relative: bool = False):
         self.demos, self.norm, self.horizon, self.shift = demos, norm, horizon, shift
         self.space = space or ChunkSpace(demos, horizon)
         self.valid = self.space.valid
         self.aux = 3 * aux_points
+        if relative and (self.space.kin is None or not aux_points):
+            raise ValueError("relative targets need the tcp_delta space (the TCP position) "
+                             "and aux_points > 0")
+        self.relative = relative
         enc = [vocab.encode(t, max_words) for t in demos.instructions]
         self.words = np.stack([e[0] for e in enc])
         self.word_mask = np.stack([e[1] for e in enc])
@@ -188,4 +193,15 @@ class Batcher:
         }
         if self.aux and d.env is not None:
             out["env"] = torch.from_numpy(self.norm.norm_env(d.env[idx])[:, : self.aux])
+            if self.relative:
+                out["relative"] = torch.from_numpy(self.relative_targets(idx))
         return out
+
+    def relative_targets(self, idx: npt.NDArray[np.int64]) -> F32:
+        """(B, 3 * aux_points) each key point minus the TCP position [RELATIVE_SCALE m],
+        world frame (the robot's base is the world origin), NaN where a task has no point."""
+        assert self.demos.env is not None
+        n = self.aux // 3
+        points = self.demos.env[idx, : self.aux].reshape(-1, n, 3)
+        tcp = self.space.state[idx, 8:11]  # proprio_features: [q, width, TCP position, ...]
+        return ((points - tcp[:, None, :]) / RELATIVE_SCALE).reshape(-1, self.aux).astype(np.float32)

@@ -75,6 +75,7 @@ class TrainConfig:
     # the trunk, so 4 draws give the head 4x the flow-matching signal at ~10 % more time.
     flow_samples: int = 4
     aux_weight: float = 1.0  # auxiliary key-point loss (models with aux_points > 0)
+    relative_weight: float = 1.0  # the relative read-out's loss (relative_points models)
     # Share of samples whose head sees only the key points and raw proprio (aux_in_context
     # models), to make a head that ignored them (z1: the same on the true points) use them.
     # Off by default: 0.5 on z1's resume lost the towel (0.45 -> 0.05) and the duck gained
@@ -227,7 +228,8 @@ def _step_loss(model: VLAModel, b: dict[str, torch.Tensor], cfg: TrainConfig,
         loss = model.loss(b["image"], b["words"], b["word_mask"], b["state"], b["actions"],
                           b["action_valid"], generator=gen, flow_samples=cfg.flow_samples,
                           env=None if frozen else b.get("env"), aux_weight=cfg.aux_weight,
-                          context_dropout=cfg.context_dropout, context_keep=cfg.context_keep)
+                          context_dropout=cfg.context_dropout, context_keep=cfg.context_keep,
+                          relative=b.get("relative"), relative_weight=cfg.relative_weight)
     if layouts is not None and not frozen:
         img, env = layouts.batch(rng, cfg.layout_batch)
         loss = loss + cfg.layout_weight * key_point_loss(model.locate(img), env)
@@ -279,7 +281,8 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
         average.updates = int(progress.get("ema_updates", 0))
     step0, samples0 = int(progress["step"]), int(progress["samples"])
     batcher = Batcher(demos, norm, vocab, horizon=model.cfg.chunk, max_words=model.cfg.max_words,
-                      shift=cfg.shift_px, space=space, aux_points=model.cfg.aux_points)
+                      shift=cfg.shift_px, space=space, aux_points=model.cfg.aux_points,
+                      relative=model.cfg.relative_points)
     rng = np.random.default_rng(cfg.seed + step0)
     layouts = _layout_batcher(cfg, model.cfg, norm, demos.tasks)
     sampler = StepSampler(demos, balanced=cfg.task_balance, correction_share=cfg.correction_share,
@@ -293,6 +296,7 @@ def train(demo_dirs: list[Path], out: Path, cfg: TrainConfig, *, resume: bool = 
                        "steps_in_demos": len(demos), "tasks": sorted(set(demos.tasks)),
                        "batch": cfg.batch, "lr": cfg.lr, "bf16": cfg.bf16,
                        "flow_samples": cfg.flow_samples, "aux_weight": cfg.aux_weight,
+                       "relative_weight": cfg.relative_weight,
                        "context_dropout": cfg.context_dropout,
                        "context_keep": list(cfg.context_keep),
                        "attention": cfg.attention, "task_balance": sampler.balanced,
