@@ -28,6 +28,7 @@ from .vla_checkpoint import VLACheckpoint, load
 from .vla_data import resize
 from .vla_kinematics import kinematics, proprio_features
 from .vla_model import TrunkOutput
+from .vla_vocab import words_of
 
 
 class BuiltinVLA:
@@ -172,8 +173,8 @@ class BuiltinVLA:
 
 
 def _words(text: str) -> str:
-    """An instruction as the level table keys it: lower case, single spaces."""
-    return " ".join(text.lower().split())
+    """An instruction as the level table keys it: its vocabulary words, space-joined."""
+    return " ".join(words_of(text))
 
 
 def _levels(levels: Sequence[float]) -> npt.NDArray[np.float64]:

@@ -171,16 +171,17 @@ def _model_config(args: argparse.Namespace) -> VLAConfig:
 
 
 def _task_weights(items: list[str]) -> tuple[tuple[str, float], ...]:
-    """["cup_on_table=0.5", ...] -> (("cup_on_table", 0.5), ...); refused before any demo loads."""
+    """["cup_on_table=0.5", ...] -> (("cup_on_table", 0.5), ...); the values are checked by
+    `TrainConfig`, before any demo loads."""
     out: list[tuple[str, float]] = []
     for item in items:
         name, eq, value = item.partition("=")
         try:
-            weight = float(value) if eq and name else float("nan")
+            weight = float(value) if eq and name else None
         except ValueError:
-            weight = float("nan")
-        if not weight > 0 or weight == float("inf"):
-            raise ValueError(f"--task-weights {item!r}: want TASK=W with W a positive number")
+            weight = None
+        if weight is None:
+            raise ValueError(f"--task-weights {item!r}: want TASK=W with W a number")
         out.append((name, weight))
     return tuple(out)
 

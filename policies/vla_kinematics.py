@@ -38,6 +38,8 @@ from .ik import IKError, PoseIK
 
 F64 = npt.NDArray[np.float64]
 TCP_STATE_DIM = 20
+# Columns of `state_features` holding the measured TCP position [m, base frame].
+TCP_POSITION = slice(8, 11)
 TCP_ACTION_DIM = 7
 
 

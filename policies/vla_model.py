@@ -49,9 +49,6 @@ class TrunkOutput:
     language_mask: Tensor
     keypoint_xy: Tensor | None = None  # (B, 2K) in [-1, 1]; None without keypoints
     key_points: Tensor | None = None  # (B, 3 * aux_points) predicted, normalised
-    # (B, 3 * aux_points) key point minus TCP [RELATIVE_SCALE m] read from the learned
-    # context (relative_points models); None otherwise
-    relative: Tensor | None = None
 
 
 # Unit [m] of the relative read-out's targets: the hand-object offsets the head acts on
@@ -214,15 +211,13 @@ class VLAModel(nn.Module):
             xy = self._keypoint_xy(self._keypoint_features(x_in)
                                    if self.keypoint_stem is not None else fine)
             parts.append(self.keypoint_proj(xy.to(fine.dtype)).to(x.dtype))
-        relative = (self.relative_head(torch.cat(parts, dim=-1))
-                    if self.relative_head is not None else None)
         points = self.aux_head(xy) if self.aux_head is not None and xy is not None else None
         if cfg.aux_in_context and points is not None:
             parts += [points.to(x.dtype), state.to(x.dtype)]
         context = torch.cat(parts, dim=-1)
         return TrunkOutput(context=context, visual=tapped[:, :nv],
                            language=tapped[:, nv: nv + nw], language_mask=word_mask,
-                           keypoint_xy=xy, key_points=points, relative=relative)
+                           keypoint_xy=xy, key_points=points)
 
     def locate(self, image: Tensor) -> Tensor:
         """image (B, 3, S, S) in [0, 1] -> (B, 3 * aux_points) normalised key points, by the
@@ -281,6 +276,15 @@ class VLAModel(nn.Module):
             mask[:, i * d: (i + 1) * d] = 1.0
         return context * mask
 
+    def relative_out(self, context: Tensor) -> Tensor:
+        """(B, C) context -> (B, 3 * aux_points) key point minus TCP [RELATIVE_SCALE m], the
+        linear read-out of its learned parts (relative_points models). Training only: the
+        loss runs it, `trunk` and inference do not."""
+        if self.relative_head is None:
+            raise ValueError("relative_out needs a relative_points model")
+        out: Tensor = self.relative_head(context[:, : self.learned_dim])
+        return out
+
     def velocity(self, x_t: Tensor, t: Tensor, context: Tensor) -> Tensor:
         """x_t (B, H, A) noisy normalised chunk; t (B,) in [0, 1]; context (B, C) -> (B, H, A)."""
         b = x_t.shape[0]
@@ -321,8 +325,8 @@ class VLAModel(nn.Module):
         loss = (err * weight).sum() / (weight.sum() * self.cfg.action_dim)
         if env is not None and out.key_points is not None:
             loss = loss + aux_weight * key_point_loss(out.key_points, env)
-        if relative is not None and out.relative is not None:
-            loss = loss + relative_weight * key_point_loss(out.relative, relative)
+        if relative is not None and self.relative_head is not None:
+            loss = loss + relative_weight * key_point_loss(self.relative_out(out.context), relative)
         return loss
 
     @torch.no_grad()

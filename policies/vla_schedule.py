@@ -47,7 +47,8 @@ class StepSampler:
 
     def _task_weights(self, weights: tuple[tuple[str, float], ...], balanced: bool
                       ) -> dict[str, float]:
-        """Each task's draw probability under balance ({} = uniform, the draws as before)."""
+        """Each task's draw probability under balance ({} = uniform, the draws as before).
+        The weights themselves are `TrainConfig.task_weights`, validated there."""
         if not weights:
             return {}
         if not balanced:
@@ -57,9 +58,6 @@ class StepSampler:
         if unknown:
             raise ValueError(f"task weights name tasks the demos lack: {unknown} "
                              f"(the demos have {self.tasks})")
-        bad = {t: w for t, w in given.items() if not (np.isfinite(w) and w > 0)}
-        if bad:
-            raise ValueError(f"task weights must be positive, got {bad}")
         raw = [given.get(t, 1.0) for t in self.tasks]
         return {t: w / sum(raw) for t, w in zip(self.tasks, raw, strict=True)}
 

@@ -19,7 +19,7 @@ import numpy.typing as npt
 import torch
 
 from .vla_data import ENV_SIZE, F32, DemoSet
-from .vla_kinematics import TcpKinematics, proprio_features
+from .vla_kinematics import TCP_POSITION, TcpKinematics, proprio_features
 from .vla_model import RELATIVE_SCALE
 from .vla_vocab import Vocab
 
@@ -203,5 +203,5 @@ class Batcher:
         assert self.demos.env is not None
         n = self.aux // 3
         points = self.demos.env[idx, : self.aux].reshape(-1, n, 3)
-        tcp = self.space.state[idx, 8:11]  # proprio_features: [q, width, TCP position, ...]
+        tcp = self.space.state[idx, TCP_POSITION]
         return ((points - tcp[:, None, :]) / RELATIVE_SCALE).reshape(-1, self.aux).astype(np.float32)

@@ -11,6 +11,7 @@ interrupted or extended run.
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -146,6 +147,15 @@ class TrainConfig:
         if self.unfreeze_keypoints and self.keypoint_share > 0.0:
             raise ValueError("TrainConfig.unfreeze_keypoints ends the two-stage schedule: it "
                              f"takes no keypoint_share (got {self.keypoint_share})")
+        names = [t for t, _ in self.task_weights]
+        if len(set(names)) < len(names):
+            raise ValueError(f"TrainConfig.task_weights names a task twice: {names}")
+        bad = {t: w for t, w in self.task_weights if not (math.isfinite(w) and w > 0)}
+        if bad:
+            raise ValueError(f"TrainConfig.task_weights must be positive and finite, got {bad}")
+        if self.task_weights and not self.task_balance:
+            raise ValueError("TrainConfig.task_weights need task_balance (they weigh the "
+                             "per-task draw)")
         if self.attention not in ATTENTION:
             raise ValueError(f"TrainConfig.attention must be one of {ATTENTION}, "
                              f"got {self.attention!r}")

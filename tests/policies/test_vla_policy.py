@@ -233,7 +233,7 @@ def test_each_instruction_sends_its_own_recorded_levels() -> None:
                                                  TOWEL: [0.0, 0.2, 1.0], "never opened": [1.0]}
     policy = BuiltinVLA(ck, flow_steps=4)
     sampled = BuiltinVLA(ck, flow_steps=4, gripper_threshold=None)
-    for text, want in ((INSTRUCTION, [0.0, 1.0]), ("  Put the CUP on the black area of the table",
+    for text, want in ((INSTRUCTION, [0.0, 1.0]), ("  Put the CUP on the black area of the table.",
                        [0.0, 1.0]), (TOWEL, [0.0, 0.2, 1.0]), ("something else", [0.0, 0.2, 1.0]),
                        ("never opened", [0.0, 0.2, 1.0])):
         policy.reset(instruction=text, seed=3)

@@ -20,7 +20,7 @@ from vlaconf.tests.policies.test_vla_data import write_demos
 from vlaconf.tests.policies.test_vla_model import TINY
 from vlaconf.tests.policies.test_vla_targets import INSTRUCTION, TCP, line_demos
 
-RELATIVE = replace(TCP, relative_points=True)
+RELATIVE = replace(TCP, relative_points=True, aux_in_context=True)
 
 
 @pytest.fixture(scope="module")
@@ -60,13 +60,25 @@ def test_the_read_out_is_linear_in_the_learned_context_and_trains_the_trunk(
     m = VLAModel(RELATIVE).train()
     b = _batcher(kin).batch(np.arange(8), None)
     out = m.trunk(b["image"], b["words"], b["word_mask"], b["state"])
-    assert out.relative is not None and out.relative.shape == (8, 3)
+    rel = m.relative_out(out.context)
+    assert rel.shape == (8, 3)
+    # Linear in the learned parts alone: the given columns after them do not move it.
+    moved = out.context.clone()
+    moved[:, m.learned_dim:] += 5.0
+    torch.testing.assert_close(m.relative_out(moved), rel)
+    with pytest.raises(ValueError, match="relative_out needs a relative_points model"):
+        VLAModel(TCP).relative_out(out.context)
+    assert m.context_dim > m.learned_dim  # the given columns the read-out must not see
+    # The trunk (what inference runs) never calls the read-out; the loss does, once.
+    calls: list[int] = []
     assert m.relative_head is not None
-    torch.testing.assert_close(out.relative, m.relative_head(out.context[:, : m.learned_dim]))
+    m.relative_head.register_forward_hook(lambda *_: calls.append(1))
+    m.trunk(b["image"], b["words"], b["word_mask"], b["state"])
+    assert not calls
     args = (b["image"], b["words"], b["word_mask"], b["state"], b["actions"], b["action_valid"])
     plain = m.loss(*args, generator=torch.Generator().manual_seed(1))
     with_rel = m.loss(*args, generator=torch.Generator().manual_seed(1), relative=b["relative"])
-    assert float(with_rel.detach()) > float(plain.detach())
+    assert float(with_rel.detach()) > float(plain.detach()) and len(calls) == 1
     m.zero_grad()
     (with_rel - plain).backward()  # type: ignore[no-untyped-call]
     # The read-out's loss reaches the transformer, so the context itself must learn it.

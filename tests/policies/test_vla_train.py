@@ -72,10 +72,16 @@ def test_task_weights_set_each_tasks_share_of_the_draws() -> None:
     assert a.tolist() == b.tolist() and StepSampler(d, balanced=True).weights == {}
     with pytest.raises(ValueError, match=r"tasks the demos lack: \['cup'\] \(the demos have"):
         StepSampler(d, balanced=True, weights=(("cup", 0.5),))
-    with pytest.raises(ValueError, match="must be positive"):
-        StepSampler(d, balanced=True, weights=(("fold_towel", 0.0),))
     with pytest.raises(ValueError, match="need task balance"):
         StepSampler(d, balanced=False, weights=(("fold_towel", 2.0),))
+    # The values are the config's to check, on construction (before any demo loads).
+    for bad in (0.0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="task_weights must be positive and finite"):
+            TrainConfig(task_weights=(("fold_towel", bad),))
+    with pytest.raises(ValueError, match="names a task twice"):
+        TrainConfig(task_weights=(("fold_towel", 1.0), ("fold_towel", 2.0)))
+    with pytest.raises(ValueError, match="task_weights need task_balance"):
+        TrainConfig(task_weights=(("fold_towel", 2.0),), task_balance=False)
 
 
 def test_cli_task_weights_are_refused_before_loading(capsys: pytest.CaptureFixture[str]) -> None:
@@ -83,14 +89,18 @@ def test_cli_task_weights_are_refused_before_loading(capsys: pytest.CaptureFixtu
 
     assert _task_weights(["cup_on_table=0.5", "fold_towel=2"]) == (("cup_on_table", 0.5),
                                                                    ("fold_towel", 2.0))
-    for bad in ("cup_on_table", "cup_on_table=", "=1", "cup_on_table=x", "cup_on_table=-1",
-                "cup_on_table=inf"):
+    for bad in ("cup_on_table", "cup_on_table=", "=1", "cup_on_table=x"):
         with pytest.raises(ValueError, match=f"--task-weights '{bad}'"):
             _task_weights([bad])
     # The CLI names it before reading a demo (the directory does not exist).
-    assert main(["train", "--demos", "/nonexistent", "--out", "/tmp/never.safetensors",
-                 "--task-weights", "cup_on_table=0"]) == 2
-    assert "--task-weights 'cup_on_table=0'" in capsys.readouterr().err
+    for bad, said in (("cup_on_table=0", "task_weights must be positive"),
+                      ("cup_on_table=-1", "task_weights must be positive"),
+                      ("cup_on_table=inf", "task_weights must be positive"),
+                      ("cup_on_table=x", "--task-weights 'cup_on_table=x'")):
+        assert main(["train", "--demos", "/nonexistent", "--out", "/tmp/never.safetensors",
+                     "--task-weights", bad]) == 2
+        err = capsys.readouterr().err
+        assert said in err and "nonexistent" not in err, (bad, err)
 
 
 def test_step_tasks_name_each_steps_episode_task() -> None:
